@@ -1,0 +1,1 @@
+"""Glue between encoders, decoders and servo policies (diffhead.adapters)."""

@@ -1,0 +1,1 @@
+"""Encoders that turn servo observations into a condition vector (diffhead.backbones)."""

@@ -1,0 +1,1 @@
+"""diffhead.bench (being built)."""

@@ -1,0 +1,1 @@
+"""diffhead.control (being built)."""

@@ -1,0 +1,1 @@
+"""diffhead.sim (being built)."""

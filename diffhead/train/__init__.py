@@ -1,0 +1,1 @@
+"""diffhead.train (being built)."""
