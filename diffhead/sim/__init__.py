@@ -1,8 +1,40 @@
 """The servo world: a batched camera over an AprilTag board (analytic projection, PyBullet
-rendering and OpenCV detection). Needs the `sim` extra only where it renders or detects."""
+rendering and OpenCV detection). Needs the `sim` extra only where it renders or detects:
+`PyBulletScene` and `TagDetector` are imported lazily, so `import diffhead.sim` imports
+neither pybullet nor cv2."""
+
+from __future__ import annotations
+
+from typing import Any
 
 from diffhead.obs import ServoObs
-from diffhead.sim.board import TagBoard
+from diffhead.sim.board import BOARD_PRESETS, TagBoard, as_board
 from diffhead.sim.camera import Camera
+from diffhead.sim.env import ServoEnv
+from diffhead.sim.sampling import SAMPLE_MARGIN_PX, SAMPLING_SETS, SamplingSet, get_sampling_set
 
-__all__ = ["Camera", "ServoObs", "TagBoard"]
+_LAZY = {"PyBulletScene": "diffhead.sim.render", "TagDetector": "diffhead.sim.detect"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'diffhead.sim' has no attribute {name!r}")
+
+
+__all__ = [
+    "BOARD_PRESETS",
+    "SAMPLE_MARGIN_PX",
+    "SAMPLING_SETS",
+    "Camera",
+    "PyBulletScene",
+    "SamplingSet",
+    "ServoEnv",
+    "ServoObs",
+    "TagBoard",
+    "TagDetector",
+    "as_board",
+    "get_sampling_set",
+]

@@ -88,3 +88,29 @@ class TagBoard:
     @classmethod
     def from_dict(cls, d: dict) -> TagBoard:
         return cls(**d)
+
+
+BOARD_PRESETS: dict[str, TagBoard] = {
+    "single": TagBoard(),
+    "grid2x2": TagBoard.grid(2, 2, tag_size=0.09, gap=0.02),
+}
+"""Named boards. "single": one 0.2 m tag (4 corners; the DiffusionVS default). "grid2x2": four
+0.09 m tags 0.02 m apart (16 corners, the same 0.2 m span, so it fits every sampling set like
+the single tag) for multi-point backbones such as GraphVS."""
+
+
+def as_board(spec: TagBoard | dict | str | None) -> TagBoard:
+    """A TagBoard from a board, its `to_dict()` config, a preset name, or None (the default)."""
+    if spec is None:
+        return TagBoard()
+    if isinstance(spec, TagBoard):
+        return spec
+    if isinstance(spec, dict):
+        return TagBoard.from_dict(spec)
+    if isinstance(spec, str):
+        if spec not in BOARD_PRESETS:
+            raise ValueError(
+                f"unknown board preset {spec!r}; choose one of {', '.join(BOARD_PRESETS)}"
+            )
+        return BOARD_PRESETS[spec]
+    raise TypeError(f"board must be a TagBoard, a dict, a preset name or None, got {type(spec)}")

@@ -25,7 +25,9 @@ class Camera:
         if self.width < 1 or self.height < 1:
             raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
         if not (self.fx > 0 and self.fy > 0):
-            raise ValueError(f"focal lengths must be positive pixels, got fx={self.fx}, fy={self.fy}")
+            raise ValueError(
+                f"focal lengths must be positive pixels, got fx={self.fx}, fy={self.fy}"
+            )
 
     @property
     def K(self) -> np.ndarray:
@@ -36,8 +38,8 @@ class Camera:
         """World points (N, 3) -> camera-frame points (..., N, 3) for poses T_wc (..., 4, 4)."""
         T_wc = np.asarray(T_wc, dtype=np.float64)
         R, t = T_wc[..., :3, :3], T_wc[..., :3, 3]
-        # p_c = R^T (p_w - t)
-        return np.einsum("...ji,...nj->...ni", R, points_world - t[..., None, :])
+        # p_c = R^T (p_w - t), as row vectors (p_w - t) R (matmul: ~5x faster than einsum)
+        return (points_world - t[..., None, :]) @ R
 
     def normalize(self, uv: np.ndarray) -> np.ndarray:
         """Pixels (..., 2) -> normalized coordinates x = K^-1 [u, v, 1] (..., 2)."""

@@ -1,0 +1,58 @@
+"""The expert (default and the paper's law) and the classical baselines on Sets A, B, C.
+
+100 frozen episodes per set, seed 0, analytic mode, default dt / gain / max_steps
+(`diffhead.control.defaults`). IBVS and PBVS read the true depth / relative pose from the
+world. Writes benchmarks/results/classical.json and prints a markdown table for the README.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+from diffhead.bench import evaluate
+from diffhead.control import CONTROLLERS, DT, GAIN, MAX_STEPS, make_controller
+
+SETS = ("A", "B", "C")
+TRIALS, SEED = 100, 0
+
+
+def _cell(x: float | None, scale: float, fmt: str) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x * scale, fmt)
+
+
+def main() -> None:
+    results, lines = {}, []
+    lines.append("| controller | set | SR (1 cm, 1°) | SR paper (5 cm, 3°) "
+                 "| SR strict (1 mm, 0.5°) | TE (mm) | RE (°) | feature losses "
+                 "| steps to converge |")
+    lines.append("|---|---|---|---|---|---|---|---|---|")
+    t0 = time.perf_counter()
+    for name in CONTROLLERS:
+        results[name] = {}
+        for s in SETS:
+            r = evaluate(make_controller(name), s, trials=TRIALS, seed=SEED, progress=False)
+            results[name][s] = {"config": r.config, "summary": r.summary()}
+            m = r.summary()
+            lines.append(
+                f"| {name} | {s} | {100 * m['sr']:.0f} % | {100 * m['sr_paper']:.0f} % "
+                f"| {100 * m['sr_strict']:.0f} % | {_cell(m['te_mean'], 1e3, '.2g')} "
+                f"| {_cell(m['re_mean'], 1, '.2g')} | {m['feature_losses']} "
+                f"| {_cell(m['steps_to_converge'], 1, '.0f')} |"
+            )
+    table = "\n".join(lines)
+    print(table)
+    print("\nTE/RE: means over primary successes. Expert: true 3D points; IBVS: true depth; "
+          f"PBVS: true pose. {TRIALS} episodes per set, seed {SEED}, dt {DT} s, gain {GAIN}, "
+          f"max {MAX_STEPS} steps. Wall time {time.perf_counter() - t0:.1f} s.")
+    path = Path(__file__).parent / "results" / "classical.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps({"trials": TRIALS, "seed": SEED, "results": results,
+                                "markdown": table}, indent=1))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+"""Servo laws as batched numpy functions: features, interaction matrices, one least-squares law.
+
+Every law returns a camera-frame twist (B, 6) = (v, w), linear first, float64, for the
+convention T_wc <- T_wc @ exp(xi * dt). Points invalid under `valid` (B, N) drop out of the
+least-squares fit (their rows get weight 0); with too few valid points the fit returns the
+minimum-norm (pseudo-inverse) solution.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from diffhead.geometry import skew, so3_log
+
+
+def point3d_interaction(P: np.ndarray) -> np.ndarray:
+    """L_P (B, N, 3, 6): dP_i/dt = L_P_i xi with L_P_i = [-I, [P_i]x] for 3D points P (B, N, 3)
+    in the camera frame."""
+    P = np.asarray(P, dtype=np.float64)
+    L = np.empty(P.shape[:-1] + (3, 6))
+    L[..., :3] = -np.eye(3)
+    L[..., 3:] = skew(P)
+    return L
+
+
+def image_point_interaction(x: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """L_x (B, N, 2, 6) of normalized image points x (B, N, 2) at depths Z (B, N) (metres):
+    dx_i/dt = L_x_i xi (Chaumette & Hutchinson 2006, eq. 11)."""
+    x = np.asarray(x, dtype=np.float64)
+    u, v = x[..., 0], x[..., 1]
+    iz = 1.0 / np.asarray(Z, dtype=np.float64)
+    zero = np.zeros_like(u)
+    row_u = np.stack([-iz, zero, u * iz, u * v, -(1.0 + u * u), v], axis=-1)
+    row_v = np.stack([zero, -iz, v * iz, 1.0 + v * v, -u * v, -u], axis=-1)
+    return np.stack([row_u, row_v], axis=-2)
+
+
+def least_squares_twist(
+    L: np.ndarray, e: np.ndarray, gain: float, valid: np.ndarray | None = None
+) -> np.ndarray:
+    """xi = -gain * L^+ e, batched: L (B, N, k, 6) per-point interaction blocks, e (B, N, k)
+    per-point errors, valid (B, N) bool or None (all valid). Returns (B, 6).
+
+    Solved through the 6x6 normal equations (L^T L) xi = -gain L^T e; a batch whose normal
+    matrix is singular (fewer than three independent valid points) falls back to the
+    pseudo-inverse, which gives the minimum-norm twist.
+    """
+    B = L.shape[0]
+    L = L.reshape(B, -1, 6)
+    e = e.reshape(B, -1)
+    if valid is not None:
+        k = L.shape[1] // valid.shape[1]
+        w = np.repeat(np.asarray(valid, dtype=np.float64), k, axis=1)
+        L = L * w[..., None]
+        e = e * w
+    Lt = np.swapaxes(L, 1, 2)
+    A, b = Lt @ L, Lt @ e[..., None]  # matmul, not einsum: ~5x faster at B = 4096
+    try:
+        xi = np.linalg.solve(A, b)[..., 0]
+        if not np.all(np.isfinite(xi)):
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        xi = (np.linalg.pinv(L) @ e[..., None])[..., 0]
+    return -gain * xi
+
+
+def pbvs_points(
+    P: np.ndarray, P_star: np.ndarray, gain: float, valid: np.ndarray | None = None
+) -> np.ndarray:
+    """The paper's expert (DiffusionVS eq. 10): xi = -gain L_P^+ (P - P*).
+
+    P: (B, N, 3) target points in the current camera frame (m); P_star: (B, N, 3) the same
+    points in the desired camera frame; gain in 1/s. Returns (B, 6).
+    """
+    P, P_star = np.asarray(P, dtype=np.float64), np.asarray(P_star, dtype=np.float64)
+    return least_squares_twist(point3d_interaction(P), P - P_star, gain, valid)
+
+
+def pbvs_pose(T_dc: np.ndarray, gain: float) -> np.ndarray:
+    """Straight-line PBVS with features (c*t_c, theta u) (Chaumette & Hutchinson 2006, sec. 4):
+    v = -gain R^T t, w = -gain theta u, with (R, t) = T_dc the current camera in the desired
+    camera frame (B, 4, 4). The camera centre then moves on a straight line to the goal in the
+    desired frame and the rotation decays along its geodesic. Returns (B, 6). This is also the
+    CNS teacher (CNS divides the linear part by the goal distance)."""
+    T_dc = np.asarray(T_dc, dtype=np.float64)
+    R, t = T_dc[:, :3, :3], T_dc[:, :3, 3]
+    v = -gain * np.einsum("bji,bj->bi", R, t)
+    w = -gain * so3_log(R)
+    return np.concatenate([v, w], axis=-1)
+
+
+def ibvs_points(
+    x: np.ndarray,
+    x_star: np.ndarray,
+    L: np.ndarray,
+    gain: float,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Classical IBVS xi = -gain L^+ (x - x*) on normalized points x, x_star (B, N, 2), with a
+    given interaction estimate L (B, N, 2, 6). Returns (B, 6)."""
+    return least_squares_twist(L, np.asarray(x) - np.asarray(x_star), gain, valid)
+
+
+def hybrid_points(
+    P: np.ndarray,
+    P_star: np.ndarray,
+    gain: float,
+    image_weight: float,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
+    """The visibility-keeping expert: the paper's 3D-point law with image-error rows stacked in.
+
+    Minimizes, over xi, sum_i ||L_P_i xi + gain (P_i - P*_i)||^2
+    + mu^2 Z_i^2 ||L_x_i xi + gain (x_i - x*_i)||^2 with x = (X/Z, Y/Z), mu = image_weight.
+    The depth factor Z_i makes the image rows metric (lateral error in metres), so mu is
+    dimensionless. Both error terms vanish at the goal, so the fixed point is unchanged; the
+    image rows pull the points toward straight image paths, which stay inside the (convex)
+    image, where the 3D-point law can swing a corner out near the border. P, P_star (B, N, 3)
+    in the current / desired camera frames. Returns (B, 6).
+    """
+    P, P_star = np.asarray(P, dtype=np.float64), np.asarray(P_star, dtype=np.float64)
+    Z = P[..., 2]
+    x, x_star = P[..., :2] / Z[..., None], P_star[..., :2] / P_star[..., 2:3]
+    scale = (image_weight * Z)[..., None]
+    L = np.concatenate(
+        [point3d_interaction(P), image_point_interaction(x, Z) * scale[..., None]], axis=-2
+    )
+    e = np.concatenate([P - P_star, (x - x_star) * scale], axis=-1)
+    return least_squares_twist(L, e, gain, valid)

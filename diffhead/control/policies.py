@@ -1,0 +1,139 @@
+"""Experts and classical baselines as policies: `reset(mask=None)`, `act(obs) -> (B, 6)`.
+
+All of them read privileged fields of `ServoObs` (true 3D points, depths or the relative
+pose), which the world provides in analytic and rendered mode alike:
+
+* `Expert`: the 3D-point PBVS law on the true points (`points`, `points_star`).
+* `IBVS`: image points from `current` / `desired` (what the camera sees, noisy or detected),
+  with the true depth of the current points, of the desired points, or both (mean of the two
+  interaction matrices).
+* `PBVS`: the true relative pose `pose` = T_dc.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from diffhead.control.defaults import GAIN, HYBRID_IMAGE_WEIGHT
+from diffhead.control.laws import (
+    hybrid_points,
+    ibvs_points,
+    image_point_interaction,
+    pbvs_points,
+    pbvs_pose,
+)
+from diffhead.obs import ServoObs
+
+EXPERT_LAWS = ("hybrid", "paper")
+IBVS_DEPTHS = ("current", "desired", "mean")
+
+
+def _require(obs: ServoObs, *names: str) -> None:
+    for name in names:
+        if getattr(obs, name) is None:
+            raise ValueError(f"this controller reads the privileged ServoObs.{name}, which is None")
+
+
+class _Stateless:
+    """Policies without internal state: `reset` only checks its argument."""
+
+    n_obs = 1
+    gain: float
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        if mask is not None and np.asarray(mask).dtype != bool:
+            raise ValueError(f"reset mask must be a bool array, got dtype {np.asarray(mask).dtype}")
+
+
+class Expert(_Stateless):
+    """The servo expert (training teacher) on the true 3D points.
+
+    law="hybrid" (default): `laws.hybrid_points`, the paper's law plus image-error rows that
+    keep the tag in view (meets the 99% bar on every set, see `control.defaults`).
+    law="paper": the paper's `-gain L_P^+ (P - P*)` exactly (`laws.pbvs_points`).
+    """
+
+    def __init__(
+        self, gain: float = GAIN, law: str = "hybrid", image_weight: float = HYBRID_IMAGE_WEIGHT
+    ) -> None:
+        if law not in EXPERT_LAWS:
+            raise ValueError(f"unknown expert law {law!r}; choose one of {', '.join(EXPERT_LAWS)}")
+        self.gain, self.law, self.image_weight = float(gain), law, float(image_weight)
+
+    def twist(self, P: np.ndarray, P_star: np.ndarray) -> np.ndarray:
+        """The law on points P, P_star (B, N, 3) in the current / desired camera frames."""
+        if self.law == "paper":
+            return pbvs_points(P, P_star, self.gain)
+        return hybrid_points(P, P_star, self.gain, self.image_weight)
+
+    def act(self, obs: ServoObs) -> np.ndarray:
+        _require(obs, "points", "points_star")
+        return self.twist(obs.points, obs.points_star)
+
+    def __repr__(self) -> str:
+        extra = f", image_weight={self.image_weight}" if self.law == "hybrid" else ""
+        return f"Expert(gain={self.gain}, law={self.law!r}{extra})"
+
+
+class IBVS(_Stateless):
+    """Classical IBVS on normalized corners, -gain L^+ (x - x*), with the interaction matrix at
+    the current points and true current depth ("current"), at the desired points and true
+    desired depth ("desired"), or the mean of the two ("mean", Malis 2004)."""
+
+    def __init__(self, depth: str = "current", gain: float = GAIN) -> None:
+        if depth not in IBVS_DEPTHS:
+            raise ValueError(
+                f"unknown IBVS depth {depth!r}; choose one of {', '.join(IBVS_DEPTHS)}"
+            )
+        self.depth, self.gain = depth, float(gain)
+
+    def act(self, obs: ServoObs) -> np.ndarray:
+        x, x_star = obs.current[:, -1], obs.desired
+        if self.depth in ("current", "mean"):
+            _require(obs, "points")
+            L = image_point_interaction(x, obs.points[..., 2])
+        if self.depth in ("desired", "mean"):
+            _require(obs, "points_star")
+            L_star = image_point_interaction(x_star, obs.points_star[..., 2])
+            L = L_star if self.depth == "desired" else 0.5 * (L + L_star)
+        return ibvs_points(x, x_star, L, self.gain, obs.valid)
+
+    def __repr__(self) -> str:
+        return f"IBVS(depth={self.depth!r}, gain={self.gain})"
+
+
+class PBVS(_Stateless):
+    """Classical PBVS with features (c*t_c, theta u) on the true relative pose T_dc."""
+
+    def __init__(self, gain: float = GAIN) -> None:
+        self.gain = float(gain)
+
+    def act(self, obs: ServoObs) -> np.ndarray:
+        _require(obs, "pose")
+        return pbvs_pose(obs.pose, self.gain)
+
+    def __repr__(self) -> str:
+        return f"PBVS(gain={self.gain})"
+
+
+CONTROLLERS: dict[str, Callable[[], _Stateless]] = {
+    "expert": lambda: Expert(law="hybrid"),
+    "expert-paper": lambda: Expert(law="paper"),
+    "pbvs": PBVS,
+    "ibvs-current": lambda: IBVS("current"),
+    "ibvs-desired": lambda: IBVS("desired"),
+    "ibvs-mean": lambda: IBVS("mean"),
+}
+"""Controller names (for the CLI) -> factories with the default gain."""
+
+
+def make_controller(name: str) -> Expert | IBVS | PBVS:
+    """A controller by name: one of `CONTROLLERS` (expert, expert-paper, pbvs, ibvs-*)."""
+    try:
+        return CONTROLLERS[name]()
+    except KeyError:
+        raise ValueError(
+            f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}"
+        ) from None

@@ -1,0 +1,336 @@
+"""`ServoEnv`: a batched camera servoing over an AprilTag board.
+
+State per env: the camera pose T_wc, the goal pose T_wd, a step counter and a done flag.
+Analytic mode (default) observes the board corners by exact projection (plus optional pixel
+noise), vectorized over envs. Rendered mode (`render=True`) observes them by rendering each
+env's camera image with PyBullet and detecting the tag with OpenCV (a Python loop over envs,
+which is what rendering costs).
+
+Episode end (`done = feature_loss | timeout`):
+* analytic: a feature loss is any corner leaving the image (outside the pixel area, or less
+  than MIN_DEPTH in front of the camera) after a step;
+* rendered: a feature loss is `max_lost_frames` consecutive frames in which some corner was
+  not detected (a frame where the tag is not found gives `valid = False` for its points);
+* timeout: `max_steps` steps taken.
+Done envs stay frozen (twist ignored, observation and info unchanged) until reset. The env
+never resets itself: call `reset(mask=info["done"])`.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from diffhead.control.defaults import DT, MAX_LOST_FRAMES, MAX_STEPS
+from diffhead.control.policies import Expert
+from diffhead.geometry import pose_errors, se3_exp, se3_inv
+from diffhead.obs import ServoObs
+from diffhead.sim.board import TagBoard, as_board
+from diffhead.sim.camera import Camera
+from diffhead.sim.sampling import MIN_DEPTH, SamplingSet, get_sampling_set
+
+
+class PosePairs(Protocol):
+    """Frozen episodes: anything with start and goal poses T_wc (n, 4, 4)."""
+
+    start: np.ndarray
+    goal: np.ndarray
+
+
+class ServoEnv:
+    """Batched servo world (numpy float64).
+
+    Args:
+        num_envs: number of parallel envs B (>= 1).
+        sampling: a set name of `SAMPLING_SETS` ("A", "B", "C") or a SamplingSet.
+        board: a TagBoard, its dict config or a preset name (default: one 0.2 m tag).
+        camera: a Camera (default 640x480, f = 600 px).
+        n_obs: frames of corner history in `ServoObs.current` (oldest first).
+        pixel_noise: std (px) of Gaussian noise added to the current corners each frame.
+        dt: control period (s); max_steps: steps before timeout; max_lost_frames: rendered-mode
+            consecutive undetected frames before a feature loss (defaults: `control.defaults`).
+        render: observe through PyBullet + OpenCV detection instead of exact projection.
+        seed: seed of the env's generator (poses and noise).
+        expert: the law behind `expert()` / `expert_chunk()` (default `Expert()`).
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        sampling: str | SamplingSet = "A",
+        *,
+        board: TagBoard | dict | str | None = None,
+        camera: Camera | None = None,
+        n_obs: int = 1,
+        pixel_noise: float = 0.0,
+        dt: float = DT,
+        max_steps: int = MAX_STEPS,
+        render: bool = False,
+        max_lost_frames: int = MAX_LOST_FRAMES,
+        seed: int | None = None,
+        expert: Expert | None = None,
+    ) -> None:
+        if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        if not isinstance(n_obs, (int, np.integer)) or n_obs < 1:
+            raise ValueError(f"n_obs must be an int >= 1, got {n_obs!r}")
+        if not (np.isfinite(pixel_noise) and pixel_noise >= 0):
+            raise ValueError(f"pixel_noise must be a std >= 0 in pixels, got {pixel_noise}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive time in seconds, got {dt}")
+        if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+            raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+        if not isinstance(max_lost_frames, (int, np.integer)) or max_lost_frames < 1:
+            raise ValueError(f"max_lost_frames must be an int >= 1, got {max_lost_frames!r}")
+        self.num_envs, self.n_obs = int(num_envs), int(n_obs)
+        self.sampling = get_sampling_set(sampling)
+        self._board = as_board(board)
+        self._camera = camera if camera is not None else Camera()
+        self.pixel_noise, self.dt = float(pixel_noise), float(dt)
+        self.max_steps, self.max_lost_frames = int(max_steps), int(max_lost_frames)
+        self.render = bool(render)
+        self.expert_policy = expert if expert is not None else Expert()
+        self._rng = np.random.default_rng(seed)
+        self._corners = self._board.corners
+        self._scene = self._detector = None
+        if self.render:
+            from diffhead.sim.detect import TagDetector
+            from diffhead.sim.render import PyBulletScene
+
+            self._scene = PyBulletScene(self._board, self._camera)
+            self._detector = TagDetector(self._board)
+        B, N = self.num_envs, self._board.num_points
+        eye = np.broadcast_to(np.eye(4), (B, 4, 4))
+        self._T_wc, self._T_wd = eye.copy(), eye.copy()
+        self._P = np.zeros((B, N, 3))
+        self._P_star = np.zeros((B, N, 3))
+        self._hist = np.zeros((B, self.n_obs, N, 2))
+        self._desired = np.zeros((B, N, 2))
+        self._desired_ok = np.zeros((B, N), dtype=bool)
+        self._valid = np.zeros((B, N), dtype=bool)
+        self._visible = np.zeros(B, dtype=bool)
+        self._steps = np.zeros(B, dtype=np.int64)
+        self._lost_run = np.zeros(B, dtype=np.int64)
+        self._feature_loss = np.zeros(B, dtype=bool)
+        self._te, self._re = np.zeros(B), np.zeros(B)
+        self._has_reset = False
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def board(self) -> TagBoard:
+        return self._board
+
+    @property
+    def camera(self) -> Camera:
+        return self._camera
+
+    @property
+    def T_wc(self) -> np.ndarray:
+        """(B, 4, 4) current camera poses (a copy)."""
+        return self._T_wc.copy()
+
+    @property
+    def T_wd(self) -> np.ndarray:
+        """(B, 4, 4) goal camera poses (a copy)."""
+        return self._T_wd.copy()
+
+    @property
+    def steps(self) -> np.ndarray:
+        return self._steps.copy()
+
+    @property
+    def done(self) -> np.ndarray:
+        return self._feature_loss | (self._steps >= self.max_steps)
+
+    # ---------------------------------------------------------------- episode control
+    def reset(
+        self,
+        seed: int | None = None,
+        *,
+        mask: np.ndarray | None = None,
+        episodes: PosePairs | None = None,
+    ) -> ServoObs:
+        """Start new episodes and return the observation of every env.
+
+        seed: re-seed the env's generator first. mask: (B,) bool, only those envs restart
+        (default all). episodes: frozen pairs with `start`, `goal` (B, 4, 4): env i restarts on
+        pair i instead of a freshly sampled one.
+        """
+        idx = self._reset_index(mask)
+        rng = self._rng if seed is None else np.random.default_rng(seed)
+        if episodes is not None:
+            pairs = []
+            for name in ("start", "goal"):
+                a = np.asarray(getattr(episodes, name), dtype=np.float64)
+                if a.shape != (self.num_envs, 4, 4) or not np.all(np.isfinite(a)):
+                    raise ValueError(f"episodes.{name} must be finite ({self.num_envs}, 4, 4) "
+                                     f"(one pair per env), got {a.shape}")
+                pairs.append(a[idx])
+            start, goal = pairs
+        else:
+            start = self.sampling.sample(len(idx), rng, self._board, self._camera)
+            goal = self.sampling.sample(len(idx), rng, self._board, self._camera)
+        P_star = self._camera.to_camera(self._corners, goal)
+        if self.render:
+            desired, desired_ok = self._detect(goal, rng, noise=False)
+        else:
+            desired, desired_ok = self._project(P_star, rng, noise=False)
+        P = self._camera.to_camera(self._corners, start)
+        frame, ok = self._observe_frame(start, P, rng)
+        # commit (nothing above touched the state)
+        self._rng = rng
+        self._T_wc[idx], self._T_wd[idx] = start, goal
+        self._P[idx], self._P_star[idx] = P, P_star
+        self._desired[idx], self._desired_ok[idx] = desired, desired_ok
+        self._hist[idx] = frame[:, None]
+        self._valid[idx] = ok & desired_ok
+        self._steps[idx] = 0
+        self._lost_run[idx] = 0
+        self._feature_loss[idx] = False
+        self._visible[idx] = self._in_view(P).all(axis=-1)
+        self._te[idx], self._re[idx] = pose_errors(start, goal)
+        self._has_reset = True
+        return self.observe()
+
+    def step(self, twist: np.ndarray) -> tuple[ServoObs, dict[str, np.ndarray]]:
+        """Apply camera twists (B, 6) = (v m/s, w rad/s) for dt: T_wc <- T_wc exp(twist dt).
+
+        Returns (obs, info); info holds (B,) arrays te (m), re (deg), visible (every corner in
+        the image), feature_loss, timeout, done, steps. Done envs ignore their twist.
+        """
+        if not self._has_reset:
+            raise RuntimeError("call reset() before step()")
+        twist = np.asarray(twist, dtype=np.float64)
+        if twist.shape != (self.num_envs, 6):
+            raise ValueError(f"twist must be ({self.num_envs}, 6) = (v, w) per env, "
+                             f"got {twist.shape}")
+        if not np.all(np.isfinite(twist)):
+            bad = np.flatnonzero(~np.all(np.isfinite(twist), axis=1))
+            raise ValueError(f"twist contains NaN or inf (envs {bad[:10].tolist()})")
+        active = ~self.done
+        moved = self._T_wc @ se3_exp(twist * self.dt)
+        T_wc = np.where(active[:, None, None], moved, self._T_wc)
+        P = self._camera.to_camera(self._corners, T_wc)
+        in_view = self._in_view(P)
+        visible = in_view.all(axis=-1)
+        lost_run, feature_loss = self._lost_run, self._feature_loss
+        if self.render:
+            idx = np.flatnonzero(active)
+            frame, ok = self._hist[:, -1].copy(), self._valid.copy()
+            frame[idx], ok[idx] = self._observe_frame(T_wc[idx], P[idx], self._rng)
+            lost_frame = ~(ok & self._desired_ok).all(axis=-1)
+            lost_run = np.where(active, np.where(lost_frame, lost_run + 1, 0), lost_run)
+            feature_loss = feature_loss | (active & (lost_run >= self.max_lost_frames))
+        else:
+            frame, ok = self._observe_frame(T_wc, P, self._rng)
+            feature_loss = feature_loss | (active & ~visible)
+        hist = np.concatenate([self._hist[:, 1:], frame[:, None]], axis=1)
+        te, re = pose_errors(T_wc, self._T_wd)
+        # commit
+        self._lost_run, self._feature_loss = lost_run, feature_loss
+        self._hist = np.where(active[:, None, None, None], hist, self._hist)
+        self._valid = np.where(active[:, None], ok & self._desired_ok, self._valid)
+        self._T_wc, self._P = T_wc, np.where(active[:, None, None], P, self._P)
+        self._visible = np.where(active, visible, self._visible)
+        self._steps = self._steps + active
+        self._te, self._re = np.where(active, te, self._te), np.where(active, re, self._re)
+        return self.observe(), self.info()
+
+    def info(self) -> dict[str, np.ndarray]:
+        """The current per-env status (see `step`)."""
+        timeout = self._steps >= self.max_steps
+        return {
+            "te": self._te.copy(),
+            "re": self._re.copy(),
+            "visible": self._visible.copy(),
+            "feature_loss": self._feature_loss.copy(),
+            "timeout": timeout,
+            "done": self._feature_loss | timeout,
+            "steps": self._steps.copy(),
+        }
+
+    def observe(self) -> ServoObs:
+        """The current observation (no step, no new noise)."""
+        if not self._has_reset:
+            raise RuntimeError("call reset() before observe()")
+        return ServoObs(
+            current=self._hist.copy(),
+            desired=self._desired.copy(),
+            valid=self._valid.copy(),
+            points=self._P.copy(),
+            points_star=self._P_star.copy(),
+            pose=se3_inv(self._T_wd) @ self._T_wc,
+        )
+
+    # ---------------------------------------------------------------- expert labels
+    def expert(self) -> np.ndarray:
+        """(B, 6) the expert's twist for the current states (true 3D points)."""
+        if not self._has_reset:
+            raise RuntimeError("call reset() before expert()")
+        return self.expert_policy.twist(self._P, self._P_star)
+
+    def expert_chunk(self, h: int) -> np.ndarray:
+        """(B, h, 6) the expert rolled forward h steps (dt each) from every current state,
+        without moving the envs; chunk[:, 0] == expert()."""
+        if not isinstance(h, (int, np.integer)) or h < 1:
+            raise ValueError(f"chunk length h must be an int >= 1, got {h!r}")
+        chunk = np.empty((self.num_envs, int(h), 6))
+        chunk[:, 0] = self.expert()
+        T_wc = self._T_wc
+        for k in range(1, h):
+            T_wc = T_wc @ se3_exp(chunk[:, k - 1] * self.dt)
+            P = self._camera.to_camera(self._corners, T_wc)
+            chunk[:, k] = self.expert_policy.twist(P, self._P_star)
+        return chunk
+
+    # ---------------------------------------------------------------- internals
+    def _reset_index(self, mask: np.ndarray | None) -> np.ndarray:
+        if mask is None:
+            return np.arange(self.num_envs)
+        mask = np.asarray(mask)
+        if mask.shape != (self.num_envs,) or mask.dtype != bool:
+            raise ValueError(f"mask must be a ({self.num_envs},) bool array, got "
+                             f"{mask.shape} {mask.dtype}")
+        if not self._has_reset and not mask.all():
+            raise RuntimeError("the first reset() must restart every env (mask=None)")
+        return np.flatnonzero(mask)
+
+    def _in_view(self, P: np.ndarray) -> np.ndarray:
+        """(k, N) bool: point in front (>= MIN_DEPTH) and inside the image."""
+        z = P[..., 2]
+        safe = np.where(z > MIN_DEPTH, z, 1.0)
+        uv = self._camera.to_pixels(P[..., :2] / safe[..., None])
+        return (z >= MIN_DEPTH) & self._camera.in_image(uv)
+
+    def _project(
+        self, P: np.ndarray, rng: np.random.Generator, noise: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Analytic corners: normalized (k, N, 2) with zeros where invalid, valid (k, N)."""
+        ok = self._in_view(P)
+        x = P[..., :2] / np.where(ok, P[..., 2], 1.0)[..., None]
+        if noise and self.pixel_noise > 0:
+            f = np.array([self._camera.fx, self._camera.fy])
+            x = x + rng.normal(0.0, self.pixel_noise, size=x.shape) / f
+        return np.where(ok[..., None], x, 0.0), ok
+
+    def _detect(
+        self, T_wc: np.ndarray, rng: np.random.Generator, noise: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Rendered corners: render each pose, detect, normalize (zeros where undetected)."""
+        k, N = len(T_wc), self._board.num_points
+        uv, ok = np.zeros((k, N, 2)), np.zeros((k, N), dtype=bool)
+        for i in range(k):
+            uv[i], ok[i] = self._detector.detect_points(self._scene.render(T_wc[i]))
+        if noise and self.pixel_noise > 0:
+            uv = uv + rng.normal(0.0, self.pixel_noise, size=uv.shape)
+        ok &= np.all(np.isfinite(uv), axis=-1)
+        x = self._camera.normalize(np.where(ok[..., None], uv, 0.0))
+        return np.where(ok[..., None], x, 0.0), ok
+
+    def _observe_frame(
+        self, T_wc: np.ndarray, P: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if self.render:
+            return self._detect(T_wc, rng, noise=True)
+        return self._project(P, rng, noise=True)

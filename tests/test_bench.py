@@ -1,0 +1,129 @@
+import json
+
+import numpy as np
+import pytest
+
+from diffhead.bench import Episodes, Report, episodes, evaluate
+from diffhead.bench.evaluate import _converge_steps, _smoothness
+from diffhead.control import Expert, make_controller
+from diffhead.sim import BOARD_PRESETS, ServoEnv
+
+
+def test_episodes_are_frozen_and_round_trip_exactly(tmp_path):
+    a, b = episodes("B", 6, seed=11), episodes("B", 6, seed=11)
+    np.testing.assert_array_equal(a.start, b.start)
+    np.testing.assert_array_equal(a.goal, b.goal)
+    assert not np.allclose(a.start, episodes("B", 6, seed=12).start)
+    a.save(tmp_path / "ep.json")
+    c = Episodes.load(tmp_path / "ep.json")
+    np.testing.assert_array_equal(c.start, a.start)
+    np.testing.assert_array_equal(c.goal, a.goal)
+    assert (c.set_name, c.seed, len(c)) == ("B", 11, 6)
+    env = ServoEnv(6, "B")
+    env.reset(seed=11)
+    np.testing.assert_array_equal(env.T_wc, a.start)
+    np.testing.assert_array_equal(env.T_wd, a.goal)
+
+
+def test_evaluate_expert_succeeds_and_reports(tmp_path):
+    r = evaluate(Expert(), "A", trials=6, seed=0, progress=False)
+    assert r.sr == r.sr_paper == r.sr_strict == 1.0
+    assert r.feature_losses == 0 and r.te_mean < 1e-3 and r.re_mean < 0.1
+    assert 10 < r.steps_to_converge < 150 and r.smoothness_mean < 1e-3
+    assert r.config["policy"].startswith("Expert(") and r.config["sampling"] == "A"
+    assert r.config["trials"] == 6 and r.config["render"] is False
+    text = str(r)
+    assert "SR primary" in text and "100.0 %" in text
+    d = json.loads(json.dumps(r.to_dict()))
+    assert d["summary"]["sr"] == 1.0
+    r.save(tmp_path / "r.json")
+    loaded = Report.load(tmp_path / "r.json")
+    assert loaded.to_dict() == r.to_dict()
+    pytest.importorskip("matplotlib")
+    r.plot(tmp_path / "r.png")
+    assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_evaluate_counts_feature_losses_of_a_bad_policy():
+    class Runaway:
+        def reset(self, mask=None):
+            pass
+
+        def act(self, obs):
+            a = np.zeros((obs.batch_size, 6))
+            a[:, 0] = 5.0
+            return a
+
+    r = evaluate(Runaway(), "A", trials=4, seed=0, progress=False)
+    assert r.sr == 0.0 and r.feature_losses == 4 and np.isnan(r.te_mean)
+    assert r.summary()["te_mean"] is None
+    assert all(s < 40 for s in r.steps)
+
+
+def test_evaluate_builds_the_env_the_policy_asks_for():
+    seen = {}
+
+    class Wants:
+        n_obs = 3
+        board = BOARD_PRESETS["grid2x2"].to_dict()
+
+        def __init__(self):
+            self.expert = Expert()
+
+        def reset(self, mask=None):
+            pass
+
+        def act(self, obs):
+            seen["shape"] = obs.current.shape
+            return self.expert.act(obs)
+
+    r = evaluate(Wants(), "A", trials=3, seed=0, max_steps=5, progress=False)
+    assert seen["shape"] == (3, 3, 16, 2)
+    assert r.config["board"]["rows"] == 2 and r.config["max_steps"] == 5
+
+
+def test_evaluate_rejects_bad_policy_output():
+    class Wrong:
+        def reset(self, mask=None):
+            pass
+
+        def act(self, obs):
+            return np.zeros((obs.batch_size, 5))
+
+    with pytest.raises(ValueError, match=r"expected \(2, 6\)"):
+        evaluate(Wrong(), "A", trials=2, progress=False)
+
+
+def test_success_criteria_and_summary_figures():
+    r = Report(config={}, te=[0.0005, 0.004, 0.03, 0.2, 0.0001],
+               re=[0.2, 0.8, 2.0, 1.0, 0.1], feature_loss=[False, False, False, False, True],
+               steps=[10, 10, 10, 10, 3], converge_step=[4, 6, None, None, None],
+               smoothness=[0.0] * 5)
+    assert r.sr == pytest.approx(0.4) and r.sr_paper == pytest.approx(0.6)
+    assert r.sr_strict == pytest.approx(0.2) and r.feature_losses == 1
+    assert r.te_mean == pytest.approx(0.00225) and r.re_mean == pytest.approx(0.5)
+    assert r.steps_to_converge == pytest.approx(5.0)
+    with pytest.raises(ValueError, match="primary, paper, strict"):
+        r.success("loose")
+
+
+def test_converge_step_and_smoothness_helpers():
+    te = np.array([[0.5, 0.5], [0.001, 0.5], [0.5, 0.001], [0.001, 0.001]])
+    re = np.zeros_like(te)
+    assert _converge_steps(te, re) == [3, 2]
+    actions = np.zeros((30, 2, 6))
+    actions[::2, 0, 0] = 1.0  # alternating: |diff| = 1 every step
+    out = _smoothness(actions, np.array([30, 30]))
+    np.testing.assert_allclose(out, [1.0, 0.0])
+
+
+def test_evaluate_rendered_uses_detections():
+    pytest.importorskip("pybullet")
+    pytest.importorskip("cv2")
+    r = evaluate(make_controller("ibvs-current"), "A", trials=1, seed=0, render=True,
+                 max_steps=15, progress=False)
+    ana = evaluate(make_controller("ibvs-current"), "A", trials=1, seed=0, max_steps=15,
+                   progress=False)
+    assert r.config["render"] is True
+    assert r.te != ana.te  # detected corners differ from the exact projection ...
+    np.testing.assert_allclose(r.te, ana.te, atol=0.02)  # ... by sub-pixel amounts

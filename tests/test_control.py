@@ -1,0 +1,157 @@
+import numpy as np
+import pytest
+
+from diffhead.control import (
+    CONTROLLERS,
+    IBVS,
+    PBVS,
+    Expert,
+    hybrid_points,
+    image_point_interaction,
+    make_controller,
+    pbvs_points,
+    pbvs_pose,
+    point3d_interaction,
+)
+from diffhead.geometry import pose_errors, se3_exp, se3_inv
+from diffhead.obs import ServoObs
+
+
+def _points(rng, B=5, N=4):
+    P = rng.uniform(-0.2, 0.2, size=(B, N, 3))
+    P[..., 2] += 0.8
+    return P
+
+
+def test_pbvs_points_equals_pinv_law():
+    rng = np.random.default_rng(0)
+    P, P_star = _points(rng), _points(rng)
+    L = point3d_interaction(P).reshape(5, -1, 6)
+    expected = -1.7 * np.einsum("bij,bj->bi", np.linalg.pinv(L), (P - P_star).reshape(5, -1))
+    np.testing.assert_allclose(pbvs_points(P, P_star, 1.7), expected, atol=1e-10)
+
+
+def test_masked_points_drop_out_and_degenerate_sets_fall_back_to_pinv():
+    rng = np.random.default_rng(1)
+    P, P_star = _points(rng, N=6), _points(rng, N=6)
+    valid = np.ones((5, 6), dtype=bool)
+    valid[:, 4:] = False
+    np.testing.assert_allclose(pbvs_points(P, P_star, 1.0, valid),
+                               pbvs_points(P[:, :4], P_star[:, :4], 1.0), atol=1e-10)
+    valid[0] = False  # nothing valid: the minimum-norm answer is zero
+    out = pbvs_points(P, P_star, 1.0, valid)
+    np.testing.assert_allclose(out[0], 0.0)
+    assert np.all(np.isfinite(out))
+
+
+def _moved_points(P, xi, dt):
+    """Points P (B, N, 3) seen from a camera moved by exp(xi dt) (camera frame)."""
+    T = se3_inv(se3_exp(xi * dt))
+    return P @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]
+
+
+def test_interaction_matrices_match_finite_differences():
+    rng = np.random.default_rng(2)
+    P, xi, dt = _points(rng), rng.normal(size=(5, 6)), 1e-6
+    P2 = _moved_points(P, xi, dt)
+    L3 = point3d_interaction(P)
+    np.testing.assert_allclose((P2 - P) / dt, np.einsum("bnij,bj->bni", L3, xi), atol=1e-5)
+    x, x2 = P[..., :2] / P[..., 2:], P2[..., :2] / P2[..., 2:]
+    Lx = image_point_interaction(x, P[..., 2])
+    np.testing.assert_allclose((x2 - x) / dt, np.einsum("bnij,bj->bni", Lx, xi), atol=1e-5)
+
+
+def _rollout(law, T_dc, steps=150, dt=0.05):
+    """Integrate T_dc <- T_dc exp(law(T_dc) dt); returns the trajectory of camera centres."""
+    centres = [T_dc[:, :3, 3]]
+    for _ in range(steps):
+        T_dc = T_dc @ se3_exp(law(T_dc) * dt)
+        centres.append(T_dc[:, :3, 3])
+    return T_dc, np.stack(centres, 1)
+
+
+def test_pbvs_pose_converges_on_a_straight_line():
+    rng = np.random.default_rng(3)
+    T0 = se3_exp(rng.normal(scale=[0.3, 0.3, 0.3, 0.8, 0.8, 0.8], size=(6, 6)))
+    T, _ = _rollout(lambda T: pbvs_pose(T, 2.0), T0)
+    te, re = pose_errors(T, np.broadcast_to(np.eye(4), T.shape))
+    assert te.max() < 1e-6 and re.max() < 1e-4
+    # the continuous-time path is straight: at a small dt the centre stays on the line
+    _, c = _rollout(lambda T: pbvs_pose(T, 2.0), T0, steps=2000, dt=0.002)
+    d0 = np.linalg.norm(c[:, 0], axis=-1, keepdims=True)
+    off_line = np.linalg.norm(np.cross(c, (c[:, 0] / d0)[:, None]), axis=-1)
+    assert np.all(off_line.max(axis=1) < 2e-3 * d0[:, 0])  # O(dt) deviation
+    # and the opposite sign convention diverges
+    T_bad, _ = _rollout(lambda T: -pbvs_pose(T, 2.0), T0, steps=20)
+    assert pose_errors(T_bad, np.broadcast_to(np.eye(4), T.shape))[0].min() > te.max() + 0.1
+
+
+@pytest.mark.parametrize("law", ["paper", "hybrid"])
+def test_expert_laws_drive_points_to_the_goal(law):
+    rng = np.random.default_rng(4)
+    board = np.array([[-0.1, 0.1, 0], [0.1, 0.1, 0], [0.1, -0.1, 0], [-0.1, -0.1, 0.0]])
+    T_wd = np.eye(4)[None].repeat(4, 0)
+    T_wd[:, :3, :3] = np.diag([1.0, -1.0, -1.0])
+    T_wd[:, 2, 3] = 0.6
+    T_wc = T_wd @ se3_exp(rng.normal(scale=[0.05, 0.05, 0.05, 0.1, 0.1, 0.6], size=(4, 6)))
+    expert = Expert(law=law)
+
+    def pts(T):
+        return (board - T[:, None, :3, 3]) @ T[:, :3, :3]
+
+    P_star = pts(T_wd)
+    np.testing.assert_allclose(expert.twist(P_star, P_star), 0.0, atol=1e-12)
+    for _ in range(150):
+        T_wc = T_wc @ se3_exp(expert.twist(pts(T_wc), P_star) * 0.05)
+    te, re = pose_errors(T_wc, T_wd)
+    assert te.max() < 1e-5 and re.max() < 1e-3
+
+
+def test_hybrid_with_zero_image_weight_is_the_paper_law():
+    rng = np.random.default_rng(5)
+    P, P_star = _points(rng), _points(rng)
+    np.testing.assert_allclose(hybrid_points(P, P_star, 2.0, 0.0), pbvs_points(P, P_star, 2.0),
+                               atol=1e-12)
+
+
+def _obs(rng, B=3):
+    P, P_star = _points(rng, B), _points(rng, B)
+    return ServoObs(current=(P[..., :2] / P[..., 2:])[:, None], desired=P_star[..., :2]
+                    / P_star[..., 2:], valid=np.ones((B, 4), bool), points=P, points_star=P_star,
+                    pose=se3_exp(rng.normal(size=(B, 6)))).validate()
+
+
+def test_every_named_controller_acts():
+    obs = _obs(np.random.default_rng(6))
+    assert set(CONTROLLERS) == {"expert", "expert-paper", "pbvs", "ibvs-current", "ibvs-desired",
+                                "ibvs-mean"}
+    for name in CONTROLLERS:
+        c = make_controller(name)
+        c.reset()
+        c.reset(np.array([True, False, True]))
+        a = c.act(obs)
+        assert a.shape == (3, 6) and a.dtype == np.float64 and np.all(np.isfinite(a))
+    assert isinstance(make_controller("pbvs"), PBVS)
+
+
+def test_ibvs_mean_is_between_current_and_desired_interaction():
+    obs = _obs(np.random.default_rng(7))
+    x, xs = obs.current[:, -1], obs.desired
+    L = 0.5 * (image_point_interaction(x, obs.points[..., 2])
+               + image_point_interaction(xs, obs.points_star[..., 2]))
+    expected = -2.0 * np.einsum("bij,bj->bi", np.linalg.pinv(L.reshape(3, -1, 6)),
+                                (x - xs).reshape(3, -1))
+    np.testing.assert_allclose(IBVS("mean").act(obs), expected, atol=1e-10)
+
+
+def test_bad_controller_arguments_name_the_choices():
+    with pytest.raises(ValueError, match="expert-paper"):
+        make_controller("ibvs")
+    with pytest.raises(ValueError, match="current, desired, mean"):
+        IBVS("median")
+    with pytest.raises(ValueError, match="hybrid, paper"):
+        Expert(law="fast")
+    obs = _obs(np.random.default_rng(8))
+    obs.points = None
+    with pytest.raises(ValueError, match="privileged ServoObs.points"):
+        Expert().act(obs)
