@@ -1,0 +1,148 @@
+"""The velocity codec: a camera twist <-> a decoupled action in [-1, 1]^8 (paper eqs. 6-8).
+
+A twist xi = (v, w) (linear first, m/s and rad/s) becomes
+
+    action = [v/|v|, w/|w|, n(l_v), n(l_w)],   l = T^-1(m) = softplus^-1(m),   m = |v| or |w|
+
+where magnitudes are first clamped to [m_min, m_max] and n() maps
+[softplus^-1(m_min), softplus^-1(m_max)] affinely onto [-1, 1]. The direction parts are already
+in [-1, 1]. The bounds are fixed (no statistics fitted to data), so every action dimension lives
+in [-1, 1] by construction, the range the heads clip their samples to.
+
+"Stop" convention: a magnitude at or below m_min encodes to exactly -1 and -1 decodes to exactly
+zero speed, so a clipped sample commands a true stop (the speed jump is m_min, 1e-4 by default).
+A magnitude-code of exactly +1 decodes to exactly m_max. A zero vector encodes to a zero direction
+part (no NaN); decode renormalizes each direction part to unit length, and a direction part of
+norm below 1e-12 decodes to zero motion.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+_TINY_DIRECTION = 1e-12  # a decoded direction part shorter than this commands no motion
+
+
+def softplus_inv(m: torch.Tensor) -> torch.Tensor:
+    """Inverse of softplus(l) = log(1 + e^l) for m > 0, computed stably as m + log(-expm1(-m)).
+
+    Accurate for tiny m (where it tends to log m) and large m (where it tends to m).
+    """
+    return m + torch.log(-torch.expm1(-m))
+
+
+def _pair(name: str, value: float | Sequence[float]) -> tuple[float, float]:
+    if isinstance(value, (int, float)):
+        return float(value), float(value)
+    pair = tuple(float(x) for x in value)
+    if len(pair) != 2:
+        raise ValueError(f"{name} must be a number or a (v, w) pair, got {value!r}")
+    return pair  # type: ignore[return-value]
+
+
+class VelocityCodec:
+    """Map twists (..., 6) to actions (..., 8) in [-1, 1] and back.
+
+    Args:
+        m_min: smallest magnitude represented (m/s for v, rad/s for w); anything at or below it
+            decodes to zero speed. A number for both parts or a (v, w) pair. Default 1e-4.
+        m_max: largest magnitude; larger speeds are clamped to it. Default 5.0.
+
+    Works on torch tensors (float32 / float64, any device) and numpy arrays (returned as numpy of
+    the same dtype). The float32 round trip is accurate to ~1e-6 relative inside [m_min, m_max].
+    """
+
+    twist_dim = 6
+    action_dim = 8
+
+    def __init__(
+        self, m_min: float | Sequence[float] = 1e-4, m_max: float | Sequence[float] = 5.0
+    ) -> None:
+        self.m_min = _pair("m_min", m_min)
+        self.m_max = _pair("m_max", m_max)
+        for lo, hi in zip(self.m_min, self.m_max, strict=True):
+            if not (0.0 < lo < hi and math.isfinite(hi)):
+                raise ValueError(
+                    f"need 0 < m_min < m_max < inf per part, got m_min={self.m_min}, "
+                    f"m_max={self.m_max}"
+                )
+        # l bounds in float64: l = m + log(-expm1(-m)).
+        self.l_min = tuple(m + math.log(-math.expm1(-m)) for m in self.m_min)
+        self.l_max = tuple(m + math.log(-math.expm1(-m)) for m in self.m_max)
+
+    def __repr__(self) -> str:
+        return f"VelocityCodec(m_min={self.m_min}, m_max={self.m_max})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, VelocityCodec) and self.to_dict() == other.to_dict()
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """JSON-ready description; `VelocityCodec.from_dict(codec.to_dict()) == codec`."""
+        return {"m_min": list(self.m_min), "m_max": list(self.m_max)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> VelocityCodec:
+        unknown = set(d) - {"m_min", "m_max"}
+        if unknown:
+            raise ValueError(f"unknown VelocityCodec keys {sorted(unknown)}; valid: m_max, m_min")
+        return cls(**d)
+
+    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        def t(v: tuple[float, float]) -> torch.Tensor:
+            return torch.tensor(v, dtype=like.dtype, device=like.device)
+
+        return t(self.m_min), t(self.m_max), t(self.l_min), t(self.l_max)
+
+    def encode(self, twist: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        """twist (..., 6) = (v, w) -> action (..., 8) = [v/|v|, w/|w|, n(l_v), n(l_w)]."""
+        xi, to_numpy = _as_tensor("twist", twist, self.twist_dim)
+        vw = xi.unflatten(-1, (2, 3))  # (..., 2, 3): the v and w parts
+        norm = torch.linalg.vector_norm(vw, dim=-1)  # (..., 2)
+        direction = vw / torch.where(norm > 0, norm, torch.ones_like(norm)).unsqueeze(-1)
+        m_min, m_max, l_min, l_max = self._bounds(xi)
+        m = torch.minimum(torch.maximum(norm, m_min), m_max)
+        code = 2.0 * (softplus_inv(m) - l_min) / (l_max - l_min) - 1.0
+        code = torch.where(norm <= m_min, -1.0, torch.where(norm >= m_max, 1.0, code))
+        action = torch.cat([direction.flatten(-2), code.clamp(-1.0, 1.0)], dim=-1)
+        return action.numpy() if to_numpy else action
+
+    def decode(self, action: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        """action (..., 8) -> twist (..., 6); codes clamped to [-1, 1], directions renormalized."""
+        a, to_numpy = _as_tensor("action", action, self.action_dim)
+        direction = a[..., :6].unflatten(-1, (2, 3))
+        norm = torch.linalg.vector_norm(direction, dim=-1, keepdim=True)
+        unit = torch.where(
+            norm >= _TINY_DIRECTION, direction / norm.clamp_min(_TINY_DIRECTION), 0.0
+        )
+        m_min, m_max, l_min, l_max = self._bounds(a)
+        code = a[..., 6:].clamp(-1.0, 1.0)
+        m = F.softplus((code + 1.0) * 0.5 * (l_max - l_min) + l_min).clamp(m_min, m_max)
+        m = torch.where(code <= -1.0, 0.0, torch.where(code >= 1.0, m_max, m))
+        twist = (unit * m.unsqueeze(-1)).flatten(-2)
+        return twist.numpy() if to_numpy else twist
+
+
+def _as_tensor(name: str, x: torch.Tensor | np.ndarray, last: int) -> tuple[torch.Tensor, bool]:
+    """Validate (..., last) floating finite input; numpy comes back as (tensor, True)."""
+    to_numpy = isinstance(x, np.ndarray)
+    if to_numpy:
+        if not np.issubdtype(x.dtype, np.floating):
+            raise TypeError(f"{name} must be a floating array (..., {last}), got {x.dtype}")
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    elif not isinstance(x, torch.Tensor):
+        raise TypeError(
+            f"{name} must be a torch.Tensor or numpy array of shape (..., {last}), "
+            f"got {type(x).__name__}"
+        )
+    if not x.is_floating_point():
+        raise TypeError(f"{name} must be floating, got {x.dtype}")
+    if x.dim() == 0 or x.shape[-1] != last:
+        raise ValueError(f"{name} must have shape (..., {last}), got {tuple(x.shape)}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} must be finite, got NaN or inf entries")
+    return x, to_numpy

@@ -1,0 +1,112 @@
+"""The MLP-ResNet trunk shared by the heads (paper section III.D).
+
+    h   = Mish(W_a a + W_c cond + b) + TimeMLP(sin_emb(t))     # combined by a sum
+    h   = h + W_2 Mish(W_1 h + b_1) + b_2                     # x depth (MLP-ResNet blocks)
+    out = W_o Mish(h) + b_o
+
+No normalization layers (the paper's blocks are Linear + Mish with residual connections); at
+batch 1 a LayerNorm would cost a quarter of a step.
+
+The first Linear on [noisy action, cond] is stored as its two weight blocks (`inp_action`,
+`inp_cond`): the same map as one Linear on the concatenation, but the cond part (and the time
+embedding of a fixed step grid) can be computed once per sampling call instead of once per step.
+The time embedding is added rather than concatenated for the same reason: a (1, width) row
+broadcasts over the batch at the cost of one add.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class SinusoidalEmbedding(nn.Module):
+    """t (N,) in [0, 1] -> (N, dim) = [sin(1000 t f_i), cos(1000 t f_i)], f_i = 10^(-4 i / half).
+
+    DDPM passes t = k / K for step index k; flow matching passes its time t directly.
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        if dim < 2 or dim % 2:
+            raise ValueError(f"time embedding dim must be even and >= 2, got {dim}")
+        half = dim // 2
+        freqs = 1000.0 * torch.exp(-math.log(10_000.0) * torch.arange(half) / half)
+        self.register_buffer("freqs", freqs, persistent=False)
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        arg = t.to(self.freqs.dtype).unsqueeze(-1) * self.freqs
+        return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+
+class ResNetBody(nn.Module):
+    """`depth` MLP residual blocks, then Mish and a Linear: h (N, width) -> (N, out_dim).
+
+    Block i: h <- h + fc2[i](Mish(fc1[i](h))). The layers are called through F.linear on their
+    parameters: at batch 1 each nn.Module call costs about as much as the matmul itself.
+    """
+
+    def __init__(self, width: int, depth: int, out_dim: int) -> None:
+        super().__init__()
+        self.fc1 = nn.ModuleList(nn.Linear(width, width) for _ in range(depth))
+        self.fc2 = nn.ModuleList(nn.Linear(width, width) for _ in range(depth))
+        self.out = nn.Linear(width, out_dim)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        for fc1, fc2 in zip(self.fc1, self.fc2, strict=True):
+            h = h + F.linear(F.mish(F.linear(h, fc1.weight, fc1.bias)), fc2.weight, fc2.bias)
+        return F.linear(F.mish(h), self.out.weight, self.out.bias)
+
+
+class Denoiser(nn.Module):
+    """Conditional denoiser: (noisy action a (N, A), time t (N,) in [0, 1], cond (N, C)) -> (N, A).
+
+    Predicts the noise (DDPM) or the velocity (flow matching); the head decides which.
+    """
+
+    def __init__(self, action_dim: int, cond_dim: int, width: int, depth: int, time_dim: int):
+        super().__init__()
+        self.inp_action = nn.Linear(action_dim, width, bias=False)
+        self.inp_cond = nn.Linear(cond_dim, width)
+        self.time_mlp = nn.Sequential(
+            SinusoidalEmbedding(time_dim),
+            nn.Linear(time_dim, width),
+            nn.Mish(),
+            nn.Linear(width, width),
+        )
+        self.body = ResNetBody(width, depth, action_dim)
+
+    def forward(self, a: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = F.mish(self.inp_action(a) + self.inp_cond(cond)) + self.time_mlp(t)
+        return self.body(h)
+
+    def prepare(
+        self, cond: torch.Tensor, t_grid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...]]:
+        """The step-independent parts of a sampling call, for `step`.
+
+        cond (N, C), t_grid (S,) -> (W_c cond + b (N, W), W_a^T (A, W), S time rows (1, W)).
+        """
+        temb = self.time_mlp(t_grid).unsqueeze(1)
+        return self.inp_cond(cond), self.inp_action.weight.t(), temb.unbind(0)
+
+    def step(
+        self, a: torch.Tensor, cond_proj: torch.Tensor, w_a_t: torch.Tensor, temb: torch.Tensor
+    ) -> torch.Tensor:
+        """forward(a, t_i, cond) from the parts `prepare` returned (same result, fewer ops)."""
+        return self.body(F.mish(torch.addmm(cond_proj, a, w_a_t)).add_(temb))
+
+
+class RegressionTrunk(nn.Module):
+    """The trunk without noisy-action input and time embedding: cond (N, C) -> (N, A)."""
+
+    def __init__(self, action_dim: int, cond_dim: int, width: int, depth: int) -> None:
+        super().__init__()
+        self.inp_cond = nn.Linear(cond_dim, width)
+        self.body = ResNetBody(width, depth, action_dim)
+
+    def forward(self, cond: torch.Tensor) -> torch.Tensor:
+        return self.body(F.mish(self.inp_cond(cond)))

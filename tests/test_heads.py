@@ -1,0 +1,140 @@
+"""DiffusionHead / RegressionHead: interface, fast sampling path, config and input checks."""
+
+import pytest
+import torch
+
+from diffhead import DiffusionHead, HeadConfig, RegressionHead, build_head
+
+TINY = {"width": 32, "depth": 2}
+
+
+def heads():
+    torch.manual_seed(0)
+    return [
+        DiffusionHead(5, 3, 2, objective="flow", **TINY),
+        DiffusionHead(5, 3, 2, objective="ddpm", **TINY),
+        DiffusionHead(5, 3, 2, objective="ddpm", sampler="ddpm", **TINY),
+        RegressionHead(5, 3, 2, **TINY),
+    ]
+
+
+@pytest.mark.parametrize("head", heads(), ids=lambda h: f"{type(h).__name__}-{h.config.sampler}")
+def test_interface_shapes_range_and_gradients(head):
+    cond = torch.randn(7, 5)
+    action = torch.rand(7, 2, 3) * 2 - 1
+    loss = head.loss(cond, action)
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in head.parameters())
+    out = head.sample(cond)
+    assert out.shape == (7, 2, 3) and out.abs().max() <= 1
+    assert not out.requires_grad
+    torch.manual_seed(3)
+    a = head(cond)
+    torch.manual_seed(3)
+    assert torch.equal(a, head.sample(cond))  # forward(cond) == sample(cond)
+    assert head.sample(cond.double()).dtype == torch.float32  # inputs are cast to the weights
+
+
+def test_fast_sampling_step_equals_the_denoiser_forward():
+    torch.manual_seed(0)
+    den = DiffusionHead(6, 8, 4, width=64, depth=3).denoiser
+    cond, a, t = torch.randn(5, 6), torch.randn(5, 32), torch.rand(3)
+    with torch.no_grad():
+        c, w, temb = den.prepare(cond, t)
+        for i in range(3):
+            want = den(a, t[i].expand(5), cond)
+            assert torch.allclose(den.step(a, c, w, temb[i]), want, atol=1e-5, rtol=1e-5)
+
+
+def test_sampling_is_reproducible_from_a_generator_or_the_global_seed():
+    torch.manual_seed(0)
+    for objective in ("flow", "ddpm"):
+        head = DiffusionHead(4, objective=objective, **TINY)
+        cond = torch.randn(3, 4)
+        gen = lambda: torch.Generator().manual_seed(11)  # noqa: E731
+        first = head.sample(cond, generator=gen())
+        assert torch.equal(first, head.sample(cond, generator=gen()))
+        other = head.sample(cond, generator=torch.Generator().manual_seed(12))
+        assert not torch.equal(first, other)
+        torch.manual_seed(5)
+        again = head.sample(cond)
+        torch.manual_seed(5)
+        assert torch.equal(again, head.sample(cond))
+
+
+def test_steps_and_sampler_overrides():
+    torch.manual_seed(0)
+    flow = DiffusionHead(4, objective="flow", **TINY)
+    assert flow.config.steps == 4 and flow.config.sampler == "euler"
+    cond = torch.randn(2, 4)
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    assert not torch.equal(flow.sample(cond, generator=g()), flow.sample(cond, 1, generator=g()))
+    ddpm = DiffusionHead(4, objective="ddpm", **TINY)
+    assert ddpm.config.steps == 10 and ddpm.config.sampler == "ddim"
+    assert ddpm.sample(cond, sampler="ddpm").shape == (2, 1, 8)  # runs all 100 steps
+    with pytest.raises(ValueError, match="all num_train_steps=100"):
+        ddpm.sample(cond, steps=10, sampler="ddpm")
+    with pytest.raises(ValueError, match="valid: ddim, ddpm"):
+        ddpm.sample(cond, sampler="euler")
+    with pytest.raises(ValueError, match="steps must be an int >= 1"):
+        flow.sample(cond, steps=0)
+    assert DiffusionHead(4, objective="ddpm", sampler="ddpm", **TINY).config.steps == 100
+    with pytest.raises(ValueError, match="no sampling steps"):
+        RegressionHead(4, **TINY).sample(cond, steps=3)
+
+
+def test_defaults_match_the_documented_ones():
+    head = DiffusionHead(16, horizon=8)
+    assert head.config == HeadConfig(16, 8, 8, "flow", 256, 3, 4, "euler", 100, 64)
+    assert 400_000 < sum(p.numel() for p in head.parameters()) < 700_000
+    reg = RegressionHead(16, horizon=8)
+    assert reg.config.objective == "regression" and reg.config.steps is None
+
+
+def test_config_validation_names_the_valid_choices():
+    with pytest.raises(ValueError, match="valid: flow, ddpm, regression"):
+        HeadConfig(4, objective="diffusion")
+    with pytest.raises(ValueError, match="valid: euler"):
+        HeadConfig(4, objective="flow", sampler="ddim")
+    with pytest.raises(ValueError, match="cond_dim must be an int >= 1"):
+        HeadConfig(0)
+    with pytest.raises(ValueError, match="width must be an int >= 1"):
+        HeadConfig(4, width=2.5)
+    with pytest.raises(ValueError, match="time_dim must be even"):
+        HeadConfig(4, time_dim=7)
+    with pytest.raises(ValueError, match="no sampler or steps"):
+        HeadConfig(4, objective="regression", steps=3)
+    with pytest.raises(ValueError, match="RegressionHead"):
+        DiffusionHead(4, objective="regression")
+    with pytest.raises(ValueError, match="unknown HeadConfig keys"):
+        HeadConfig.from_dict({"cond_dim": 4, "widht": 3})
+
+
+def test_config_round_trip_and_build_head():
+    for config in (HeadConfig(4, 2, 3, "ddpm", 16, 1), HeadConfig(4, objective="regression")):
+        assert HeadConfig.from_dict(config.to_dict()) == config
+        head = build_head(config)
+        assert head.config == config
+    assert isinstance(build_head(HeadConfig(4, objective="regression")), RegressionHead)
+    assert isinstance(build_head(HeadConfig(4, objective="flow")), DiffusionHead)
+    with pytest.raises(TypeError, match="HeadConfig"):
+        build_head({"cond_dim": 4})
+
+
+@pytest.mark.parametrize("head", heads()[::3], ids=["diffusion", "regression"])
+def test_bad_inputs_say_what_was_expected_and_what_came(head):
+    with pytest.raises(ValueError, match=r"cond must have shape \(B, 5\), got \(2, 4\)"):
+        head.sample(torch.zeros(2, 4))
+    with pytest.raises(ValueError, match=r"cond must have shape \(B, 5\), got \(5,\)"):
+        head.sample(torch.zeros(5))
+    with pytest.raises(TypeError, match="floating tensor.*torch.int64"):
+        head.sample(torch.zeros(2, 5, dtype=torch.int64))
+    with pytest.raises(TypeError, match="got ndarray"):
+        head.sample(torch.zeros(2, 5).numpy())
+    with pytest.raises(ValueError, match="finite"):
+        head.sample(torch.full((2, 5), float("inf")))
+    with pytest.raises(ValueError, match=r"action must have shape \(2, 2, 3\), got \(2, 3\)"):
+        head.loss(torch.zeros(2, 5), torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="action must be finite"):
+        head.loss(torch.zeros(2, 5), torch.full((2, 2, 3), float("nan")))
