@@ -1,0 +1,87 @@
+"""The DiffusionVS input encoder: tag corners flattened into a condition vector (paper eq. 5)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from diffhead._checks import check_tensor
+
+ERROR_GAIN = 10.0  # e spans about +-1 but most states are within 0.1 of the goal
+ERROR_EPS = 1e-6  # |e| floor in the log (normalized units; 1e-6 is ~0.6 mpx at f = 600 px)
+LOG_SCALE = 5.0  # log(|e| + eps) lies in [-13.8, 0.4]; / 5 keeps it O(1)
+
+
+class CornerEncoder(nn.Module):
+    """cond = [x_c over n_obs frames, x_d, e] (paper eqs. 4-5, section III.D), optionally + pose.
+
+    Encoder protocol (shared with every backbone, read by `diffhead.adapters.ServoPolicy`):
+    `forward(obs, state) -> (feature (B, F), state)`, `feature_dim`, `n_obs`,
+    `reset_state(state, mask)`, `twist_scale(obs) -> (B, 6)` and `can_act(valid) -> (B,)`.
+    It has no parameters and no recurrent state (the state stays None).
+
+    Args:
+        n_points: N, the number of target points (4 corners of one tag).
+        n_obs: T, frames of current corners in the condition (oldest first).
+        with_error: append the error state e = x_c - x_d (2N, current frame; paper eq. 4: the
+            servo map is f: E -> V) decoupled like the codec decouples the twist: ERROR_GAIN * e,
+            its direction e / |e| and its log-magnitude log(|e| + ERROR_EPS) / LOG_SCALE. All of
+            it is a fixed function of the corners (no new information, no fitted statistics), but
+            it hands the MLP the small differences that decide the twist near the goal instead
+            of a cancellation of two large inputs: on the same expert data and budget the
+            action-space MSE drops 13x (README, "Design choices"). False = paper eq. 5 exactly.
+        with_pose: append the true relative pose T_dc (the paper's "w/ Pose" rows) as its
+            translation (3, m) and the first two columns of its rotation (6): a continuous
+            rotation code, unlike axis-angle, which jumps at 180 deg of relative yaw.
+
+    obs keys: "current" (B, T, N, 2), "desired" (B, N, 2), and "pose" (B, 4, 4) if with_pose.
+    feature_dim = 2 N (T + 1) (+ 4 N + 1 with error) (+ 9 with pose): 16 for the paper's 4
+    corners and T = 1 (33 with the error features).
+    """
+
+    def __init__(self, n_points: int = 4, n_obs: int = 1, with_error: bool = True,
+                 with_pose: bool = False) -> None:  # fmt: skip
+        super().__init__()
+        if n_points < 1 or n_obs < 1:
+            raise ValueError(f"need n_points >= 1 and n_obs >= 1, got {n_points}, {n_obs}")
+        self.n_points, self.n_obs = int(n_points), int(n_obs)
+        self.with_error, self.with_pose = bool(with_error), bool(with_pose)
+        n = 2 * self.n_points
+        self.feature_dim = (n * (self.n_obs + 1) + (2 * n + 1 if self.with_error else 0)
+                            + (9 if self.with_pose else 0))  # fmt: skip
+
+    def extra_repr(self) -> str:
+        return (f"n_points={self.n_points}, n_obs={self.n_obs}, with_error={self.with_error}, "
+                f"with_pose={self.with_pose}")
+
+    def config(self) -> dict:
+        return {"type": "corners", "n_points": self.n_points, "n_obs": self.n_obs,
+                "with_error": self.with_error, "with_pose": self.with_pose}
+
+    def forward(self, obs: dict[str, torch.Tensor], state: None = None):
+        b = obs["current"].shape[0]
+        cur = check_tensor("obs['current']", obs["current"], ("B", self.n_obs, self.n_points, 2))
+        des = check_tensor("obs['desired']", obs["desired"], (b, self.n_points, 2))
+        parts = [cur.reshape(b, -1), des.reshape(b, -1)]
+        if self.with_error:
+            e = (cur[:, -1] - des).reshape(b, -1)
+            norm = torch.linalg.vector_norm(e, dim=1, keepdim=True)
+            parts += [ERROR_GAIN * e, e / (norm + ERROR_EPS),
+                      torch.log(norm + ERROR_EPS) / LOG_SCALE]  # fmt: skip
+        if self.with_pose:
+            if obs.get("pose") is None:
+                raise ValueError("CornerEncoder(with_pose=True) needs obs['pose'] (B, 4, 4)")
+            pose = check_tensor("obs['pose']", obs["pose"], (b, 4, 4))
+            parts += [pose[:, :3, 3], pose[:, :3, :2].transpose(1, 2).reshape(b, 6)]
+        return torch.cat(parts, dim=1), None
+
+    def reset_state(self, state: None, mask: torch.Tensor) -> None:
+        return None
+
+    def twist_scale(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Ones: the corner networks predict twists in m/s and rad/s directly."""
+        return torch.ones(obs["current"].shape[0], 6, dtype=obs["current"].dtype)
+
+    def can_act(self, valid: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: a flat corner vector needs every corner detected."""
+        return valid.all(dim=-1)
