@@ -1,1 +1,11 @@
-"""diffhead.train (being built)."""
+"""Training: a replay buffer, collectors (envs + a policy copy), a learner, online and static
+runs (`train(TrainConfig(...), out_dir)`)."""
+
+from .buffer import ReplayBuffer
+from .collect import Collector, transition_specs
+from .config import TrainConfig
+from .learn import Learner
+from .trainer import Run, build_policy, train
+
+__all__ = ["Collector", "Learner", "ReplayBuffer", "Run", "TrainConfig", "build_policy",
+           "train", "transition_specs"]

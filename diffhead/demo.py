@@ -1,0 +1,60 @@
+"""The main job (`diffhead demo`, `make demo`): the shipped DiffusionVS and regression
+checkpoints on 100 frozen Set-A episodes beside the paper's Table I, then 5 episodes through
+PyBullet rendering and AprilTag detection, and a trajectory PNG. No training; about a minute."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+# The paper's Table I (SR %, TE cm, RE deg; success TE < 5 cm and RE < 3 deg).
+PAPER_TABLE_I = {
+    "diffusionvs": {"sr": 100, "te_cm": 0.54, "re_deg": 0.53},
+    "regression": {"sr": 31, "te_cm": 1.81, "re_deg": 1.83},
+    "diffusionvs-pose": {"sr": 97, "te_cm": 0.79, "re_deg": 0.86},
+    "regression-pose": {"sr": 67, "te_cm": 1.51, "re_deg": 1.50},
+}
+
+
+def table_rows(reports: dict) -> list[str]:
+    """Markdown rows: ours (primary and paper criteria, means over successes) vs the paper."""
+    rows = ["| policy | SR 1cm/1deg | SR 5cm/3deg | TE (cm) | RE (deg) | feature losses "
+            "| paper SR | paper TE (cm) | paper RE (deg) |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in reports.items():
+        p = PAPER_TABLE_I.get(name, {})
+        rows.append(f"| {name} | {100 * r.sr:.0f} % | {100 * r.sr_paper:.0f} % "
+                    f"| {100 * r.te_mean:.3f} | {r.re_mean:.3f} | {r.feature_losses} "
+                    f"| {p.get('sr', '-')} | {p.get('te_cm', '-')} | {p.get('re_deg', '-')} |")
+    return rows
+
+
+def run_demo(out: str | Path = "demo_out", *, trials: int = 100, rendered: int = 5) -> dict:
+    """Evaluate the shipped checkpoints; write out/demo.json and out/trajectories.png."""
+    from diffhead.adapters import ServoPolicy
+    from diffhead.bench import evaluate
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    reports = {}
+    for name in ("diffusionvs", "regression"):
+        policy = ServoPolicy.load(name)
+        reports[name] = evaluate(policy, "A", trials=trials, seed=0)
+        print(f"\n{name}: {reports[name]}")
+    print("\nSet A, 100 frozen episodes (seed 0); TE/RE are means over successes:")
+    print("\n".join(table_rows(reports)))
+
+    print(f"\nDiffusionVS through PyBullet rendering + AprilTag detection, {rendered} episodes:")
+    rendered_report = evaluate(ServoPolicy.load("diffusionvs"), "A", trials=rendered, seed=0,
+                               render=True)  # fmt: skip
+    print(rendered_report)
+    rendered_report.plot(out / "trajectories.png")
+    summary = {"analytic": {k: r.summary() for k, r in reports.items()},
+               "rendered": rendered_report.summary(), "paper_table_i": PAPER_TABLE_I,
+               "seconds": time.perf_counter() - started}  # fmt: skip
+    (out / "demo.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"\nwrote {out / 'trajectories.png'} and {out / 'demo.json'} "
+          f"in {summary['seconds']:.0f} s")
+    return summary

@@ -1,0 +1,89 @@
+"""Collection: batched envs + a copy of the policy; every visited state gets an expert label.
+
+A `Collector` owns the world and a policy copy and exchanges only plain data with the learner
+(`collect() -> transitions`, `load_weights(state_dict)`), so a distributed engine can host many
+collectors (e.g. Ray actors) feeding one learner.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from diffhead.obs import ServoObs
+
+SUCCESS_TE = 1e-3  # m: an episode that reaches TE < 1 mm and RE < 0.1 deg restarts
+SUCCESS_RE = 0.1  # deg
+
+
+def transition_specs(n_obs: int, n_points: int, horizon: int) -> dict:
+    """ReplayBuffer specs of one labelled frame (float32 storage; `valid` bool)."""
+    return {
+        "current": ((n_obs, n_points, 2), "float32"),
+        "desired": ((n_points, 2), "float32"),
+        "valid": ((n_points,), "bool"),
+        "pose": ((4, 4), "float32"),
+        "points_star": ((n_points, 3), "float32"),
+        "expert": ((horizon, 6), "float32"),
+    }
+
+
+def _frame(obs: ServoObs, expert: np.ndarray) -> dict[str, np.ndarray]:
+    return {"current": obs.current, "desired": obs.desired, "valid": obs.valid,
+            "pose": obs.pose, "points_star": obs.points_star, "expert": expert}  # fmt: skip
+
+
+class Collector:
+    """Acts in `env` with `policy` (or the expert), labels each state with `expert_chunk`.
+
+    Args:
+        env: a `ServoEnv` (any batched world with the same reset/step/expert_chunk interface).
+        policy: the student (`reset(mask)`, `act(obs)`); a `ServoPolicy` copy for online
+            training, or None to let the expert drive every env (static datasets).
+        horizon: H, length of the expert twist chunk stored with each frame.
+        expert_fraction: probability that a new episode is driven by the expert rather than the
+            student (keeps expert-quality states near the goal in the buffer early on).
+        seed: seeds the env and the expert/student draw of every episode.
+
+    Episodes restart on feature loss, timeout, or success (TE < 1 mm and RE < 0.1 deg).
+    """
+
+    def __init__(self, env, policy=None, *, horizon: int = 1, expert_fraction: float = 0.1,
+                 seed: int = 0) -> None:  # fmt: skip
+        if not 0.0 <= expert_fraction <= 1.0:
+            raise ValueError(f"expert_fraction must be in [0, 1], got {expert_fraction}")
+        self.env, self.policy, self.horizon = env, policy, int(horizon)
+        self.expert_fraction = 1.0 if policy is None else float(expert_fraction)
+        self.rng = np.random.default_rng(seed)
+        self.obs = env.reset(seed=seed)
+        if policy is not None:
+            policy.reset()
+        self.by_expert = self.rng.random(env.num_envs) < self.expert_fraction
+        self.episodes = self.successes = self.feature_losses = 0
+
+    def load_weights(self, state_dict: dict[str, torch.Tensor]) -> None:
+        """Take the learner's latest weights."""
+        self.policy.load_state_dict(state_dict)
+
+    def collect(self, steps: int = 1) -> dict[str, np.ndarray]:
+        """Run `steps` control steps in every env; returns steps * B labelled frames."""
+        frames = []
+        for _ in range(steps):
+            label = self.env.expert_chunk(self.horizon)
+            frames.append(_frame(self.obs, label))
+            twist = label[:, 0].copy()
+            if self.policy is not None and not self.by_expert.all():
+                student = self.policy.act(self.obs)
+                twist[~self.by_expert] = student[~self.by_expert]
+            self.obs, info = self.env.step(twist)
+            success = (info["te"] < SUCCESS_TE) & (info["re"] < SUCCESS_RE)
+            restart = info["done"] | success
+            if restart.any():
+                self.episodes += int(restart.sum())
+                self.successes += int(success.sum())
+                self.feature_losses += int(info["feature_loss"].sum())
+                self.obs = self.env.reset(mask=restart)
+                if self.policy is not None:
+                    self.policy.reset(mask=restart)
+                self.by_expert[restart] = self.rng.random(int(restart.sum())) < self.expert_fraction
+        return {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}

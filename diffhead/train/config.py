@@ -1,0 +1,94 @@
+"""`TrainConfig`: one validated description of a training run, saved next to its results."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+BACKBONES = ("corners",)
+HEADS = ("diffusion", "regression")
+OBJECTIVES = ("flow", "ddpm")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run (online by default, paper Algorithm 1; `static=True` for the baseline).
+
+    Budget: `frames` labelled frames are collected in total (online: while the student acts;
+    static: once, with the expert driving). Online, a gradient step is taken every
+    `frames_per_update` frames after `warmup_frames`; static, `epochs` passes over the dataset.
+    Evaluation during training uses `eval_seed` (a validation seed), never the tables' seed 0.
+    """
+
+    backbone: str = "corners"
+    head: str = "diffusion"
+    objective: str = "flow"
+    with_pose: bool = False
+    with_error: bool = True
+    static: bool = False
+    frames: int = 1_000_000
+    sampling: str = "A"
+    num_envs: int = 64
+    n_obs: int = 1
+    horizon: int = 8
+    n_act: int | None = None
+    width: int = 256
+    depth: int = 3
+    steps: int | None = None
+    batch_size: int = 256
+    lr: float = 3e-4
+    weight_decay: float = 1e-6
+    ema_decay: float | None = 0.999
+    frames_per_update: int = 64
+    warmup_frames: int = 10_000
+    epochs: int = 10
+    expert_fraction: float = 0.1
+    buffer_capacity: int = 1_000_000
+    pixel_noise: float = 0.0
+    sync_every: int = 10
+    eval_every: int = 100_000
+    eval_trials: int = 50
+    eval_seed: int = 1
+    checkpoint_every: int = 250_000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name, valid in (("backbone", BACKBONES), ("head", HEADS), ("objective", OBJECTIVES)):
+            if getattr(self, name) not in valid:
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; valid: "
+                                 f"{', '.join(valid)}")  # fmt: skip
+        for name in ("frames", "num_envs", "n_obs", "horizon", "width", "batch_size",
+                     "frames_per_update", "epochs", "buffer_capacity", "sync_every",
+                     "eval_every", "eval_trials", "checkpoint_every"):  # fmt: skip
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if self.n_act is not None and not 1 <= self.n_act <= self.horizon:
+            raise ValueError(f"n_act must be in [1, horizon={self.horizon}], got {self.n_act}")
+        if not 0.0 <= self.expert_fraction <= 1.0:
+            raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.warmup_frames < 0 or self.warmup_frames >= self.frames and not self.static:
+            raise ValueError(f"warmup_frames must be in [0, frames), got {self.warmup_frames}")
+
+    @property
+    def total_updates(self) -> int:
+        """Gradient steps of the whole run (sets the LR schedule)."""
+        if self.static:
+            return max(1, self.epochs * self.frames // self.batch_size)
+        return max(1, (self.frames - self.warmup_frames) // self.frames_per_update)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown TrainConfig keys {sorted(unknown)}")
+        return cls(**d)
+
+    def replace(self, **changes) -> TrainConfig:
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,101 @@
+"""Learning: the policy's weights, an AdamW optimizer, an optional EMA, and a LR schedule.
+
+A `Learner` exchanges only plain data with collectors (`update(batch)`, `weights()`), so it
+could run under torch DDP while collectors run elsewhere.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+from torch import nn
+
+
+class Learner:
+    """Gradient steps on minibatches for a policy with a `loss(batch)` method.
+
+    Args:
+        policy: the module trained (its `loss(batch) -> scalar`).
+        lr, weight_decay: AdamW; the rate warms up linearly over `warmup` updates, then
+            follows a cosine down to `lr * final_lr_ratio` at `total_updates` (constant after).
+        grad_clip: max global gradient norm.
+        ema_decay: keep an exponential moving average of the weights (None: off); `weights()`
+            returns the EMA when on (the EMA is what collectors act with and what is shipped).
+    """
+
+    def __init__(self, policy: nn.Module, *, lr: float = 3e-4, weight_decay: float = 1e-6,
+                 warmup: int = 500, total_updates: int = 100_000, final_lr_ratio: float = 0.1,
+                 grad_clip: float = 1.0, ema_decay: float | None = 0.999) -> None:  # fmt: skip
+        self.policy = policy
+        self.optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=weight_decay)
+        self.lr, self.warmup, self.total = lr, int(warmup), max(1, int(total_updates))
+        self.final_lr_ratio, self.grad_clip = final_lr_ratio, grad_clip
+        self.ema = None
+        if ema_decay is not None:
+            self.ema_decay = float(ema_decay)
+            self.ema = copy.deepcopy(policy).requires_grad_(False)
+        self.updates = 0
+
+    def lr_at(self, update: int) -> float:
+        if update < self.warmup:
+            return self.lr * (update + 1) / self.warmup
+        progress = min(1.0, (update - self.warmup) / max(1, self.total - self.warmup))
+        floor = self.final_lr_ratio
+        return self.lr * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+    def update(self, batch: dict[str, torch.Tensor]) -> float:
+        """One gradient step on `batch`; returns the loss."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr_at(self.updates)
+        self.policy.train()
+        loss = self.policy.loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip)
+        self.optimizer.step()
+        if self.ema is not None:
+            with torch.no_grad():
+                for e, p in zip(self.ema.parameters(), self.policy.parameters(), strict=True):
+                    e.lerp_(p, 1.0 - self.ema_decay)
+        self.updates += 1
+        return float(loss.detach())
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        """The weights collectors should act with (the EMA when on)."""
+        return (self.ema if self.ema is not None else self.policy).state_dict()
+
+    def published(self) -> nn.Module:
+        """The module to evaluate and ship (the EMA when on)."""
+        return self.ema if self.ema is not None else self.policy
+
+    # ---- resume -------------------------------------------------------------------------------
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        """Everything needed to resume, flattened to named tensors (safetensors-ready)."""
+        out = {f"policy.{k}": v for k, v in self.policy.state_dict().items()}
+        if self.ema is not None:
+            out.update({f"ema.{k}": v for k, v in self.ema.state_dict().items()})
+        for i, state in self.optimizer.state_dict()["state"].items():
+            for name, value in state.items():
+                out[f"opt.{i}.{name}"] = torch.as_tensor(value)
+        out["updates"] = torch.tensor(self.updates)
+        return out
+
+    def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        from diffhead.serialization import load_state_dict_strict
+
+        def part(prefix: str) -> dict[str, torch.Tensor]:
+            return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+        load_state_dict_strict(self.policy, part("policy."))
+        if self.ema is not None:
+            load_state_dict_strict(self.ema, part("ema."))
+        opt = self.optimizer.state_dict()
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        for key, value in part("opt.").items():
+            i, name = key.split(".", 1)
+            state.setdefault(int(i), {})[name] = value
+        opt["state"] = state
+        self.optimizer.load_state_dict(opt)
+        self.updates = int(tensors["updates"])
