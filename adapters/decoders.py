@@ -36,6 +36,7 @@ class HeadDecoder(nn.Module):
         if output not in OUTPUTS:
             raise ValueError(f"unknown output {output!r}; valid: {', '.join(OUTPUTS)}")
         self.head, self.codec, self.output = head, codec, output
+        self.sampling: dict = {}  # overrides for head.sample (e.g. {"steps": 2}); not saved
 
     @property
     def in_features(self) -> int:
@@ -47,7 +48,7 @@ class HeadDecoder(nn.Module):
 
     def sample(self, feature: torch.Tensor, generator: torch.Generator | None = None):
         """A twist chunk (B, H, 6) in the head's units (m/s, rad/s unless the encoder scales)."""
-        return self.codec.decode(self.head.sample(feature, generator=generator))
+        return self.codec.decode(self.head.sample(feature, generator=generator, **self.sampling))
 
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
         chunk = self.sample(feature)
@@ -57,6 +58,9 @@ class HeadDecoder(nn.Module):
         """The head's loss on codec-encoded expert twists (B, H, 6) (or (B, 6) when H = 1)."""
         if expert_twist.dim() == 2 and self.horizon == 1:
             expert_twist = expert_twist.unsqueeze(1)
+        if expert_twist.shape[1:] != (self.horizon, 6):
+            raise ValueError(f"expert_twist must be (B, {self.horizon}, 6) twist chunks, got "
+                             f"{tuple(expert_twist.shape)}")
         return self.head.loss(feature, self.codec.encode(expert_twist.to(feature.dtype)))
 
     def config(self) -> dict:

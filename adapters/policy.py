@@ -134,7 +134,10 @@ class ServoPolicy(nn.Module):
             if mask is None:
                 self.generator.manual_seed(self.seed)
             return
-        mask = np.asarray(mask, dtype=bool)
+        mask = np.asarray(mask)
+        if mask.shape != self._next.shape or mask.dtype != bool:
+            raise ValueError(f"mask must be a ({self._next.shape[0]},) bool array, got "
+                             f"{mask.shape} {mask.dtype}")
         self._next[mask] = self.n_act
         if self._state is not None:
             self._state = self.encoder.reset_state(self._state, torch.from_numpy(mask))

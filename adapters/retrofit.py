@@ -13,10 +13,10 @@ from .decoders import DiffusionDecoder
 def infer_in_features(module: nn.Module) -> int | None:
     """The input width of a decoder: its first nn.Linear's in_features (module order), or None."""
     for m in module.modules():
+        if isinstance(m, nn.modules.lazy.LazyModuleMixin):
+            return None  # not initialized yet: its width is unknown until the first call
         if isinstance(m, nn.Linear):
             return m.in_features
-        if isinstance(m, nn.LazyLinear):
-            return None
     return None
 
 
@@ -52,6 +52,8 @@ def retrofit(
             f"cannot infer the input width of {type(model).__name__}.{attr} "
             f"({type(old).__name__} has no nn.Linear); pass retrofit(..., in_features=F)"
         )
+    if objective not in ("flow", "ddpm"):
+        raise ValueError(f"unknown objective {objective!r}; valid: flow, ddpm")
     head = DiffusionHead(width, objective=objective, **head_kwargs)
     decoder = DiffusionDecoder(head, codec, output="twist")
     param = next(iter(old.parameters()), None)

@@ -16,6 +16,8 @@ def _threads(n: int | None) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    if args.backbone in ("graphvs", "graphdiffvs"):
+        return _cmd_train_sequence(args)
     from diffhead.train import TrainConfig, train
     from diffhead.train.presets import preset
 
@@ -34,6 +36,42 @@ def _cmd_train(args: argparse.Namespace) -> int:
     policy = train(cfg, args.out, progress=not args.quiet)
     print(f"saved {Path(args.out) / 'policy'}.safetensors/.json; "
           f"last log row: {json.dumps(policy.meta.get('final', {}))}")  # fmt: skip
+    return 0
+
+
+def _cmd_train_sequence(args: argparse.Namespace) -> int:
+    from diffhead.train.sequence import SequenceConfig, train_sequence
+
+    changes = {k: v for k, v in {
+        "frames": args.frames, "seed": args.seed, "init_weights": args.init_weights,
+        "num_envs": args.num_envs, "sampling": (args.set,) if args.set else None,
+    }.items() if v is not None}  # fmt: skip
+    if args.init_weights:
+        changes["init"] = "cns"
+    cfg = SequenceConfig(backbone=args.backbone, **changes)
+    _threads(args.threads)
+    policy = train_sequence(cfg, args.out, progress=not args.quiet)
+    print(f"saved {Path(args.out) / 'policy'}.safetensors/.json; "
+          f"last log row: {json.dumps(policy.meta.get('final', {}))}")  # fmt: skip
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from diffhead.adapters import ServoPolicy
+    from diffhead.bench.compare import compare, format_table
+
+    _threads(args.threads)
+    sources = args.checkpoints or ["graphvs", "graphdiffvs"]
+    policies = {name: ServoPolicy.load(src)
+                for name, src in zip(["graphvs", "graphdiffvs"], sources, strict=True)}
+    result = compare(policies, args.sets, trials=args.trials, seed=args.seed,
+                     progress=not args.quiet)  # fmt: skip
+    result["checkpoints"] = [str(s) for s in sources]
+    print(format_table(result))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}")
     return 0
 
 
@@ -92,7 +130,11 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a servo policy (online by default)")
     t.add_argument("--preset", help="a shipped checkpoint's preset: diffusionvs, "
                    "diffusionvs-ddpm, regression, diffusionvs-pose, regression-pose")
-    t.add_argument("--backbone", choices=["corners"])
+    t.add_argument("--backbone", choices=["corners", "graphvs", "graphdiffvs"],
+                   help="graphvs / graphdiffvs: the CNS-style sequence trainer (2x2 board)")
+    t.add_argument("--init-weights", help="graphvs/graphdiffvs: start the encoder + backbone "
+                   "(and GraphVS's decoder) from the CNS release weights at this path")
+    t.add_argument("--num-envs", type=int, help="graphvs/graphdiffvs: parallel envs")
     t.add_argument("--head", choices=["diffusion", "regression"])
     t.add_argument("--objective", choices=["flow", "ddpm"])
     t.add_argument("--with-pose", action="store_true", help="append the true relative pose")
@@ -117,6 +159,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", help="report JSON (default benchmarks/results/eval-*.json)")
     e.add_argument("--plot", help="also write the report's PNG here")
     e.set_defaults(fn=_cmd_eval)
+
+    c = sub.add_parser("compare", help="Table III: GraphVS vs GraphDiffVS on Sets A, B, C")
+    c.add_argument("--backbone", choices=["graphvs"], default="graphvs")
+    c.add_argument("--sets", nargs="+", default=["A", "B", "C"], choices=["A", "B", "C"])
+    c.add_argument("--trials", type=int, default=100)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--checkpoints", nargs=2, metavar=("GRAPHVS", "GRAPHDIFFVS"),
+                   help="checkpoint paths (default: the shipped graphvs, graphdiffvs)")
+    c.add_argument("--out", default="benchmarks/results/table3.json")
+    c.add_argument("--quiet", action="store_true", help="no progress bars")
+    c.set_defaults(fn=_cmd_compare)
 
     d = sub.add_parser("demo", help="the main job: shipped checkpoints on Set A, rendered runs")
     d.add_argument("--out", default="demo_out")

@@ -13,7 +13,8 @@ from diffhead.sim.camera import Camera
 from diffhead.sim.env import ServoEnv
 from diffhead.sim.sampling import SAMPLE_MARGIN_PX, SAMPLING_SETS, SamplingSet, get_sampling_set
 
-_LAZY = {"PyBulletScene": "diffhead.sim.render", "TagDetector": "diffhead.sim.detect"}
+_LAZY = {"PyBulletScene": "diffhead.sim.render", "TagDetector": "diffhead.sim.detect",
+         "ImageObserver": "diffhead.sim.observer"}
 
 
 def __getattr__(name: str) -> Any:
@@ -29,6 +30,7 @@ __all__ = [
     "SAMPLE_MARGIN_PX",
     "SAMPLING_SETS",
     "Camera",
+    "ImageObserver",
     "PyBulletScene",
     "SamplingSet",
     "ServoEnv",

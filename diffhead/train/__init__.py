@@ -9,3 +9,6 @@ from .trainer import Run, build_policy, train
 
 __all__ = ["Collector", "Learner", "ReplayBuffer", "Run", "TrainConfig", "build_policy",
            "train", "transition_specs"]
+from .sequence import SequenceConfig, SequenceRun, train_sequence  # noqa: E402
+
+__all__ += ["SequenceConfig", "SequenceRun", "train_sequence"]

@@ -79,8 +79,11 @@ class ReplayBuffer:
         state = self.rng.bit_generator.state
         rng = np.array([int(state["state"]["state"]), int(state["state"]["inc"]),
                         int(state["has_uint32"]), int(state["uinteger"])], dtype=object)
-        np.savez(path, _meta=meta, _rng=rng.astype(str),
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp.npz")  # written whole, then renamed
+        np.savez(tmp, _meta=meta, _rng=rng.astype(str),
                  **{k: v[: self.size] for k, v in self.data.items()})  # fmt: skip
+        os.replace(tmp, path)
 
     def load(self, path: str | os.PathLike) -> None:
         """Restore what `save` wrote into this (identically specified) buffer."""

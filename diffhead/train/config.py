@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from diffhead.sim.sampling import SAMPLING_SETS
+
 BACKBONES = ("corners",)
 HEADS = ("diffusion", "regression")
 OBJECTIVES = ("flow", "ddpm")
@@ -36,8 +38,9 @@ class TrainConfig:
     depth: int = 3
     steps: int | None = None
     batch_size: int = 256
-    lr: float = 3e-4
+    lr: float = 1e-3
     weight_decay: float = 1e-6
+    lr_warmup: int = 500
     ema_decay: float | None = 0.999
     frames_per_update: int = 64
     warmup_frames: int = 10_000
@@ -46,6 +49,7 @@ class TrainConfig:
     buffer_capacity: int = 1_000_000
     pixel_noise: float = 0.0
     sync_every: int = 10
+    log_every: int = 20_000
     eval_every: int = 100_000
     eval_trials: int = 50
     eval_seed: int = 1
@@ -58,7 +62,7 @@ class TrainConfig:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; valid: "
                                  f"{', '.join(valid)}")  # fmt: skip
         for name in ("frames", "num_envs", "n_obs", "horizon", "width", "batch_size",
-                     "frames_per_update", "epochs", "buffer_capacity", "sync_every",
+                     "frames_per_update", "epochs", "buffer_capacity", "sync_every", "log_every",
                      "eval_every", "eval_trials", "checkpoint_every"):  # fmt: skip
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -69,8 +73,19 @@ class TrainConfig:
             raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.warmup_frames < 0 or self.warmup_frames >= self.frames and not self.static:
+        if self.warmup_frames < 0 or (self.warmup_frames >= self.frames and not self.static):
             raise ValueError(f"warmup_frames must be in [0, frames), got {self.warmup_frames}")
+        if self.sampling not in SAMPLING_SETS:
+            raise ValueError(f"unknown sampling set {self.sampling!r}; valid: "
+                             f"{', '.join(SAMPLING_SETS)}")  # fmt: skip
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise ValueError(f"seed must be an int, got {self.seed!r}")
+        if not self.pixel_noise >= 0:
+            raise ValueError(f"pixel_noise must be a std >= 0 in pixels, got {self.pixel_noise}")
+        if self.ema_decay is not None and not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1) or None, got {self.ema_decay}")
+        if not isinstance(self.lr_warmup, int) or self.lr_warmup < 0:
+            raise ValueError(f"lr_warmup must be an int >= 0 updates, got {self.lr_warmup!r}")
 
     @property
     def total_updates(self) -> int:

@@ -23,6 +23,8 @@ class Learner:
         grad_clip: max global gradient norm.
         ema_decay: keep an exponential moving average of the weights (None: off); `weights()`
             returns the EMA when on (the EMA is what collectors act with and what is shipped).
+            The decay warms up as min(ema_decay, (1 + n) / (10 + n)) after n updates, so the
+            average never drags in the random initial weights.
     """
 
     def __init__(self, policy: nn.Module, *, lr: float = 3e-4, weight_decay: float = 1e-6,
@@ -56,9 +58,10 @@ class Learner:
         nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip)
         self.optimizer.step()
         if self.ema is not None:
+            decay = min(self.ema_decay, (1 + self.updates) / (10 + self.updates))
             with torch.no_grad():
                 for e, p in zip(self.ema.parameters(), self.policy.parameters(), strict=True):
-                    e.lerp_(p, 1.0 - self.ema_decay)
+                    e.lerp_(p, 1.0 - decay)
         self.updates += 1
         return float(loss.detach())
 

@@ -32,8 +32,6 @@ from .collect import Collector, transition_specs
 from .config import TrainConfig
 from .learn import Learner
 
-LOG_EVERY = 20_000  # frames between log rows
-
 
 def build_policy(cfg: TrainConfig, n_points: int = 4) -> ServoPolicy:
     """The untrained ServoPolicy a config describes (seeded by cfg.seed)."""
@@ -60,7 +58,8 @@ class Run:
         self.out.mkdir(parents=True, exist_ok=True)
         self.policy = build_policy(cfg)
         self.learner = Learner(self.policy, lr=cfg.lr, weight_decay=cfg.weight_decay,
-                               total_updates=cfg.total_updates, ema_decay=cfg.ema_decay)
+                               warmup=cfg.lr_warmup, total_updates=cfg.total_updates,
+                               ema_decay=cfg.ema_decay)  # fmt: skip
         specs = transition_specs(cfg.n_obs, 4, cfg.horizon)
         capacity = cfg.frames if cfg.static else min(cfg.buffer_capacity, cfg.frames)
         self.buffer = ReplayBuffer(capacity, specs, seed=cfg.seed)
@@ -101,7 +100,7 @@ class Run:
             if iteration % cfg.sync_every == 0:
                 collector.load_weights(self.learner.weights())
             bar.update(n)
-            if since_log >= LOG_EVERY or self.frames >= cfg.frames:
+            if since_log >= cfg.log_every or self.frames >= cfg.frames:
                 evaluate_now = since_eval >= cfg.eval_every or self.frames >= cfg.frames
                 self._log(losses, bar, evaluate_now, collector)
                 since_log, losses = 0, []
@@ -127,12 +126,12 @@ class Run:
         per_epoch = max(1, len(self.buffer) // cfg.batch_size)
         bar = self._bar(cfg.total_updates, f"static updates ({cfg.epochs} epochs)")
         bar.update(self.learner.updates)
-        losses, rng = [], np.random.default_rng(cfg.seed)
-        order = rng.permutation(len(self.buffer))
+        losses, order = [], None
         while self.learner.updates < cfg.total_updates:
             i = self.learner.updates % per_epoch
-            if i == 0:
-                order = rng.permutation(len(self.buffer))
+            if i == 0 or order is None:  # each epoch's order comes from (seed, epoch): resumable
+                epoch_rng = np.random.default_rng([cfg.seed, self.learner.updates // per_epoch])
+                order = epoch_rng.permutation(len(self.buffer))
             index = order[i * cfg.batch_size: (i + 1) * cfg.batch_size]
             losses.append(self.learner.update(self.buffer.gather(index)))
             bar.update(1)
@@ -142,6 +141,8 @@ class Run:
                 last = self.learner.updates == cfg.total_updates
                 self._log(losses, bar, last or epoch % max(1, cfg.epochs // 5) == 0, None)
                 losses = []
+                if epoch % max(1, cfg.epochs // 5) == 0:
+                    self._save_resume()
         bar.close()
 
     # ---- logging, evaluation, checkpoints -----------------------------------------------------

@@ -1,0 +1,62 @@
+"""Observations from real images: AprilTag corners detected in camera frames -> `ServoObs`.
+
+This is what drives a real camera: no simulator, no privileged fields, only the detector and
+the intrinsics. Needs the `sim` extra (OpenCV).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from diffhead.obs import ServoObs
+from diffhead.sim.board import TagBoard, as_board
+from diffhead.sim.camera import Camera
+
+
+class ImageObserver:
+    """Detect the board in images and build `ServoObs` (batch 1) with an `n_obs` history.
+
+    Usage:
+        observer = ImageObserver(camera, board, n_obs=policy.n_obs)
+        observer.set_goal(goal_image)           # the desired view
+        twist = policy.act(observer.observe(frame))[0]   # (6,) camera twist, m/s and rad/s
+
+    A frame in which some corner is not detected gives `valid = False` for those points (the
+    history keeps their last seen position), so the policy can refuse to act (a corner policy
+    returns a zero twist) instead of acting on stale data.
+    """
+
+    def __init__(self, camera: Camera, board: TagBoard | dict | str | None = None, *,
+                 n_obs: int = 1, refine: str = "subpix") -> None:  # fmt: skip
+        from diffhead.sim.detect import TagDetector
+
+        if n_obs < 1:
+            raise ValueError(f"n_obs must be >= 1, got {n_obs}")
+        self.camera, self.board, self.n_obs = camera, as_board(board), int(n_obs)
+        self.detector = TagDetector(self.board, refine=refine)
+        self.desired: np.ndarray | None = None
+        self._hist: np.ndarray | None = None
+
+    def _normalized(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        corners, valid = self.detector.detect_points(image)
+        return self.camera.normalize(np.where(valid[:, None], corners, 0.0)), valid
+
+    def set_goal(self, image: np.ndarray) -> None:
+        """Detect the desired corners in the goal image; raise if the board is not fully seen."""
+        x, valid = self._normalized(image)
+        if not valid.all():
+            raise ValueError(f"the goal image shows {int(valid.sum())} of {valid.size} corners; "
+                             "the goal view must show the whole board")
+        self.desired, self._hist = x, None
+
+    def observe(self, image: np.ndarray) -> ServoObs:
+        """The observation (B = 1) of a new frame."""
+        if self.desired is None:
+            raise RuntimeError("call set_goal(goal_image) before observe()")
+        x, valid = self._normalized(image)
+        if self._hist is None:
+            self._hist = np.repeat(x[None], self.n_obs, axis=0)
+        x = np.where(valid[:, None], x, self._hist[-1])
+        self._hist = np.concatenate([self._hist[1:], x[None]])
+        return ServoObs(current=self._hist[None].copy(), desired=self.desired[None].copy(),
+                        valid=valid[None])  # fmt: skip

@@ -1,0 +1,355 @@
+"""On-policy sequence training of recurrent servo nets (GraphVS, GraphDiffVS), as CNS trains.
+
+Per control step every env is observed, the net (encoder with its GRU memory, then decoder)
+is run once with gradients, the loss of that step is the decoder's own loss against the
+teacher (the straight-line PBVS twist `control.pbvs_pose` from the true pose T_dc, linear part
+divided by the distance prior d), and the net's own twist drives the env (on-policy), except in
+about `expert_fraction` of the episodes (10%, drawn per episode), which the teacher drives so
+that states near the goal are seen from the start. Every `tbptt` steps (truncated BPTT, 8) the
+losses of the window are summed, one optimizer step is taken and the GRU memory is detached.
+Episodes restart on success (TE < 1 mm and RE < 0.1 deg), feature loss or timeout; their memory
+is reset (`encoder.reset_state`). GraphVS trains with its (1 - cos) + 0.1 MSE loss, GraphDiffVS
+with the diffusion loss of its retrofitted decoder: same loop, frames, envs and teacher.
+
+Acting and learning are fused here (the frame that is acted on is the frame that is learned,
+through the recurrent memory), unlike `Collector`/`Learner` of the replay-buffer trainer; the
+optimizer, LR schedule, EMA and resume tensors are `Learner`'s.
+
+A run folder holds policy.safetensors/.json (the EMA weights as a ServoPolicy), log.json and
+log.csv (loss, frames/s, validation SR per set on `eval_seed`) and resume/ (learner tensors and
+counters: a killed run started again with the same folder and config continues).
+
+Initialization (`init`): "scratch" or "cns". The comparison is fair either way as long as both
+arms use the same: with "cns" both start from the official CNS encoder + backbone (GraphVS
+keeps CNS's decoder too; GraphDiffVS's diffusion head starts from random). See `INIT_NOTE`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from diffhead.adapters import ServoPolicy, obs_to_tensors
+from diffhead.backbones.graphvs import GraphVS, graphdiffvs, graphvs_policy
+from diffhead.control import pbvs_pose
+from diffhead.obs import ServoObs
+from diffhead.serialization import load_checkpoint, save_checkpoint
+from diffhead.sim import BOARD_PRESETS, ServoEnv
+
+from .collect import SUCCESS_RE, SUCCESS_TE
+from .learn import Learner
+
+SEQUENCE_BACKBONES = ("graphvs", "graphdiffvs")
+INITS = ("scratch", "cns")
+TEACHER_GAIN = 1.0
+"""1/s. CNS's teacher is v = -R^T t, w = -theta u (gain 1), linear part / d; the CNS weights
+output that magnitude. At our dt = 0.05 s it shrinks the error 5% per step: a Set-C start
+(<= ~2.5 m) is under 1 cm in ~110 of the 200 steps, and the normalized magnitudes stay inside
+the codec's default [1e-4, 5] (|v|/d <= 4.1, |w| <= pi on Sets A, B, C)."""
+INIT_NOTE = (
+    "init='cns' starts both arms from the official CNS encoder + backbone (GraphDiffVS's "
+    "diffusion head from random); init='scratch' starts both from random. The CNS weights are "
+    "not shipped; pass their path."
+)
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    """A sequence-training run (validated; saved next to its results).
+
+    frames: labelled frames (env steps x envs) in total; `num_envs` envs are split evenly over
+    the `sampling` sets; one gradient step per `tbptt` control steps. Validation evaluates the
+    EMA policy on `eval_trials` episodes of every training set with `eval_seed` (never the
+    tables' seed 0). Env seeds derive from `seed` and are offset from 0.
+    """
+
+    backbone: str = "graphvs"
+    frames: int = 500_000
+    sampling: tuple[str, ...] = ("A", "B", "C")
+    board: str = "grid2x2"
+    num_envs: int = 24
+    tbptt: int = 8
+    expert_fraction: float = 0.1
+    gain: float = TEACHER_GAIN
+    init: str = "scratch"
+    init_weights: str | None = None
+    hidden: int = 128
+    width: int = 256
+    depth: int = 3
+    steps: int | None = None
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup: int = 100
+    grad_clip: float = 1.0
+    ema_decay: float | None = 0.995
+    eval_every: int = 100_000
+    eval_trials: int = 30
+    eval_seed: int = 1
+    log_every: int = 10_000
+    checkpoint_every: int = 100_000
+    seed: int = 1
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "sampling", tuple(self.sampling))
+        if self.backbone not in SEQUENCE_BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; valid: "
+                             f"{', '.join(SEQUENCE_BACKBONES)}")  # fmt: skip
+        if self.init not in INITS:
+            raise ValueError(f"unknown init {self.init!r}; valid: {', '.join(INITS)}")
+        if self.init == "cns" and not self.init_weights:
+            raise ValueError("init='cns' needs init_weights, the path of cns_state_dict.pth")
+        if not self.sampling or not set(self.sampling) <= {"A", "B", "C"}:
+            raise ValueError(f"sampling must name sets among A, B, C, got {self.sampling}")
+        for name in ("frames", "num_envs", "tbptt", "hidden", "width", "eval_every",
+                     "eval_trials", "log_every", "checkpoint_every"):  # fmt: skip
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if self.num_envs % len(self.sampling):
+            raise ValueError(f"num_envs={self.num_envs} must split evenly over the "
+                             f"{len(self.sampling)} sets {self.sampling}")  # fmt: skip
+        if not 0.0 <= self.expert_fraction <= 1.0:
+            raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
+        if self.gain <= 0 or self.lr <= 0:
+            raise ValueError(f"gain and lr must be > 0, got {self.gain}, {self.lr}")
+
+    @property
+    def frames_per_update(self) -> int:
+        return self.num_envs * self.tbptt
+
+    @property
+    def total_updates(self) -> int:
+        return max(1, self.frames // self.frames_per_update)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["sampling"] = list(self.sampling)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SequenceConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        if set(d) - names:
+            raise ValueError(f"unknown SequenceConfig keys {sorted(set(d) - names)}")
+        return cls(**d)
+
+    def replace(self, **changes) -> SequenceConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def build_graph_net(cfg: SequenceConfig) -> GraphVS:
+    """GraphVS, or GraphDiffVS (`graphdiffvs`), initialized per `cfg.init` (seeded)."""
+    torch.manual_seed(cfg.seed)
+    if cfg.init == "cns":
+        if cfg.hidden != 128:
+            raise ValueError(f"the CNS weights have hidden 128, the config asks {cfg.hidden}")
+        net = GraphVS.from_cns_state_dict(cfg.init_weights)
+    else:
+        net = GraphVS(cfg.hidden)
+    if cfg.backbone == "graphdiffvs":
+        base = net
+        net = graphdiffvs(cfg.hidden, width=cfg.width, depth=cfg.depth, steps=cfg.steps)
+        net.encoder.load_state_dict(base.encoder.state_dict())
+    return net
+
+
+def build_graph_policy(cfg: SequenceConfig) -> ServoPolicy:
+    """The untrained ServoPolicy of a config (board = the config's board preset)."""
+    return graphvs_policy(build_graph_net(cfg), board=BOARD_PRESETS[cfg.board].to_dict(),
+                          seed=cfg.seed, meta={"train": cfg.to_dict()})  # fmt: skip
+
+
+class SetMixEnv:
+    """Several ServoEnvs (one per sampling set) stepped as one batch: envs are ordered set by
+    set, `per_set` each. Same reset(mask)/step(twist) interface as ServoEnv."""
+
+    def __init__(self, sets: tuple[str, ...], per_set: int, board: str, seed: int) -> None:
+        self.envs = [ServoEnv(per_set, s, board=board, seed=seed + 7919 * k)
+                     for k, s in enumerate(sets)]  # fmt: skip
+        self.per_set, self.num_envs = per_set, per_set * len(sets)
+
+    def _split(self, a: np.ndarray) -> list[np.ndarray]:
+        return [a[k * self.per_set: (k + 1) * self.per_set] for k in range(len(self.envs))]
+
+    def reset(self, mask: np.ndarray | None = None) -> ServoObs:
+        masks = [None] * len(self.envs) if mask is None else self._split(mask)
+        return _cat([e.reset(mask=m) if m is None or m.any() else e.observe()
+                     for e, m in zip(self.envs, masks, strict=True)])  # fmt: skip
+
+    def step(self, twist: np.ndarray) -> tuple[ServoObs, dict[str, np.ndarray]]:
+        out = [e.step(t) for e, t in zip(self.envs, self._split(twist), strict=True)]
+        info = {k: np.concatenate([i[k] for _, i in out]) for k in out[0][1]}
+        return _cat([o for o, _ in out]), info
+
+
+def _cat(parts: list[ServoObs]) -> ServoObs:
+    return ServoObs(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                       for f in dataclasses.fields(ServoObs)})  # fmt: skip
+
+
+class SequenceLearner(Learner):
+    """`Learner` (AdamW, warm-up + cosine LR, EMA, resume tensors) stepping on a loss that
+    the caller computed over a truncated-BPTT window."""
+
+    def step(self, loss: torch.Tensor) -> float:
+        """One gradient step on `loss` (a scalar with a graph to this learner's policy)."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr_at(self.updates)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip)
+        self.optimizer.step()
+        if self.ema is not None:
+            with torch.no_grad():
+                for e, p in zip(self.ema.parameters(), self.policy.parameters(), strict=True):
+                    e.lerp_(p, 1.0 - self.ema_decay)
+        self.updates += 1
+        return float(loss.detach())
+
+
+class SequenceRun:
+    """One sequence-training run in a folder (resumes what is there)."""
+
+    def __init__(self, cfg: SequenceConfig, out: str | Path, *, progress: bool = True) -> None:
+        self.cfg, self.out, self.progress = cfg, Path(out), progress
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.policy = build_graph_policy(cfg)
+        self.learner = SequenceLearner(
+            self.policy, lr=cfg.lr, weight_decay=cfg.weight_decay, warmup=cfg.warmup,
+            total_updates=cfg.total_updates, grad_clip=cfg.grad_clip, ema_decay=cfg.ema_decay)
+        self.frames, self.rows = 0, []
+        self.started = time.perf_counter()
+        self._resume()
+
+    def train(self) -> ServoPolicy:
+        """Run to the end of the frame budget; returns the published (EMA) policy, saved."""
+        cfg = self.cfg
+        enc, dec = self.policy.encoder, self.policy.decoder
+        seed = 1000 * cfg.seed + self.frames + 1  # a resumed run starts fresh episodes
+        env = SetMixEnv(cfg.sampling, cfg.num_envs // len(cfg.sampling), cfg.board, seed)
+        rng = np.random.default_rng(seed)
+        gen = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        obs, state = env.reset(), None
+        by_expert = rng.random(env.num_envs) < cfg.expert_fraction
+        episodes = successes = 0
+        losses: list[float] = []
+        next_log, next_eval, next_ckpt = (self._next(self.frames, cfg.log_every),
+                                          self._next(self.frames, cfg.eval_every),
+                                          self._next(self.frames, cfg.checkpoint_every))
+        bar = tqdm(total=cfg.frames, initial=min(self.frames, cfg.frames), unit_scale=True,
+                   desc=f"{cfg.backbone} frames", disable=not self.progress)  # fmt: skip
+        self.policy.train()
+        while self.frames < cfg.frames and self.learner.updates < cfg.total_updates:
+            loss = torch.zeros(())
+            for _ in range(cfg.tbptt):
+                x = obs_to_tensors(obs)
+                feature, state = enc(x, state)
+                scale = enc.twist_scale(x).to(feature)
+                teacher = pbvs_pose(obs.pose, cfg.gain)
+                loss = loss + dec.loss(feature, torch.as_tensor(teacher).to(feature) / scale)
+                with torch.no_grad():
+                    f = feature.detach()
+                    own = dec.sample(f, generator=gen)[:, 0] if hasattr(dec, "sample") else dec(f)
+                twist = np.where(by_expert[:, None], teacher, (own * scale).double().numpy())
+                obs, info = env.step(twist)
+                success = (info["te"] < SUCCESS_TE) & (info["re"] < SUCCESS_RE)
+                restart = info["done"] | success
+                if restart.any():
+                    episodes, successes = episodes + int(restart.sum()), successes + int(
+                        success.sum())
+                    obs = env.reset(mask=restart)
+                    state = enc.reset_state(state, torch.from_numpy(restart))
+                    by_expert[restart] = rng.random(int(restart.sum())) < cfg.expert_fraction
+            losses.append(self.learner.step(loss))
+            state = state.detach()
+            self.frames += cfg.frames_per_update
+            bar.update(cfg.frames_per_update)
+            done = self.frames >= cfg.frames
+            if self.frames >= next_log or done:
+                evaluate_now = self.frames >= next_eval or done
+                row = self._row(losses, successes / max(episodes, 1), evaluate_now)
+                bar.set_postfix({k: round(v, 3) for k, v in row.items()
+                                 if k == "loss" or k.startswith("val_sr_")})  # fmt: skip
+                losses, next_log = [], self._next(self.frames, cfg.log_every)
+                next_eval = self._next(self.frames, cfg.eval_every) if evaluate_now else next_eval
+            if self.frames >= next_ckpt:
+                self._save_resume()
+                next_ckpt = self._next(self.frames, cfg.checkpoint_every)
+        bar.close()
+        return self.finish()
+
+    @staticmethod
+    def _next(frames: int, every: int) -> int:
+        return (frames // every + 1) * every
+
+    # ---- logging, validation, checkpoints ------------------------------------------------------
+    def validate(self) -> dict:
+        """SR (TE < 1 cm, RE < 1 deg) of the EMA policy per training set, on `eval_seed`."""
+        from diffhead.bench import evaluate
+
+        out = {}
+        for s in self.cfg.sampling:
+            report = evaluate(self.learner.published(), s, trials=self.cfg.eval_trials,
+                              seed=self.cfg.eval_seed, progress=False)  # fmt: skip
+            out[f"val_sr_{s}"] = report.sr
+            out[f"val_te_mean_all_{s}"] = report.te_mean_all
+        return out
+
+    def _row(self, losses: list[float], train_success: float, evaluate_now: bool) -> dict:
+        elapsed = time.perf_counter() - self.started
+        row = {"frames": self.frames, "updates": self.learner.updates,
+               "loss": float(np.mean(losses)) if losses else math.nan,
+               "lr": self.learner.lr_at(self.learner.updates),
+               "frames_per_s": self.frames / max(elapsed, 1e-9), "elapsed_s": elapsed,
+               "train_episode_success": train_success}  # fmt: skip
+        if evaluate_now:
+            row.update(self.validate())
+        self.rows.append(row)
+        (self.out / "log.json").write_text(json.dumps(
+            {"config": self.cfg.to_dict(), "rows": self.rows}, indent=2) + "\n")
+        keys = sorted({k for r in self.rows for k in r})
+        with open(self.out / "log.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=keys)
+            writer.writeheader()
+            writer.writerows(self.rows)
+        return row
+
+    def _save_resume(self) -> None:
+        state = {"config": self.cfg.to_dict(), "frames": self.frames, "rows": self.rows,
+                 "elapsed_s": time.perf_counter() - self.started}  # fmt: skip
+        save_checkpoint(self.out / "resume" / "learner", self.learner.state_tensors(), state)
+
+    def _resume(self) -> None:
+        path = self.out / "resume" / "learner"
+        if not path.with_suffix(".json").is_file():
+            return
+        tensors, state = load_checkpoint(path)
+        if state["config"] != self.cfg.to_dict():
+            raise ValueError(f"{path.parent} belongs to a run with another config; use a new "
+                             "--out folder or the same config")  # fmt: skip
+        self.learner.load_state_tensors(tensors)
+        self.frames, self.rows = int(state["frames"]), list(state["rows"])
+        self.started -= float(state["elapsed_s"])
+
+    def finish(self) -> ServoPolicy:
+        policy = self.learner.published().eval()
+        policy.meta = {"train": self.cfg.to_dict(), "final": self.rows[-1] if self.rows else {}}
+        policy.save(self.out / "policy")
+        self._save_resume()
+        return policy
+
+
+def train_sequence(cfg: SequenceConfig, out: str | Path, *, progress: bool = True) -> ServoPolicy:
+    """Train GraphVS or GraphDiffVS per `cfg` into folder `out` (resuming); returns the policy."""
+    return SequenceRun(cfg, out, progress=progress).train()

@@ -1,0 +1,141 @@
+"""GraphVS / GraphDiffVS as servo policies and their sequence trainer: checkpoints, the
+recurrent memory inside ServoPolicy.act, GraphDiffVS learning, resume, and Table III."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from diffhead.adapters import DiffusionDecoder, ServoPolicy, obs_to_tensors
+from diffhead.backbones.graphvs import GraphVS, GraphVSDecoder, graphdiffvs, graphvs_policy
+from diffhead.bench.compare import PAPER_TABLE3, compare, format_table
+from diffhead.control import PBVS, Expert, pbvs_pose
+from diffhead.sim import BOARD_PRESETS, ServoEnv
+from diffhead.train.sequence import SequenceConfig, SequenceRun
+
+BOARD = BOARD_PRESETS["grid2x2"].to_dict()
+
+
+def _tiny(kind: str) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return GraphVS(hidden=16) if kind == "graphvs" else graphdiffvs(16, width=16, depth=1)
+
+
+def _obs(b: int = 4, seed: int = 3):
+    return ServoEnv(b, "A", board="grid2x2", seed=seed).reset()
+
+
+@pytest.mark.parametrize("kind", ["graphvs", "graphdiffvs"])
+def test_graph_policy_save_load_round_trip(tmp_path, kind):
+    policy = graphvs_policy(_tiny(kind), board=BOARD, seed=5)
+    assert policy.n_act == 1 and policy.horizon == 1 and policy.board == BOARD
+    policy.save(tmp_path / "p")
+    loaded = ServoPolicy.load(tmp_path / "p")
+    assert loaded.config() == policy.config()
+    assert type(loaded.decoder) is type(policy.decoder)
+    for k, v in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k
+    obs = _obs()
+    policy.eval().reset()
+    assert np.array_equal(loaded.act(obs), policy.act(obs))  # same weights, same seeded noise
+
+
+def test_graph_decoder_config_rejects_another_type():
+    with pytest.raises(ValueError, match="graphvs"):
+        GraphVSDecoder.from_config({"type": "diffusion", "hidden": 16, "norm_weight": 0.1})
+
+
+def test_act_with_a_missing_point_carries_and_resets_the_memory():
+    policy = graphvs_policy(_tiny("graphvs"), board=BOARD).eval()
+    obs = _obs()
+    obs.valid[0, 3] = False  # one corner of env 0 not seen
+    obs.current[0, :, 3] = 0.0
+    obs.valid[1] = False  # env 1 sees nothing: it cannot act
+    first = policy.act(obs)
+    assert first.shape == (4, 6) and np.isfinite(first).all()
+    assert np.all(first[1] == 0) and np.abs(first[0]).sum() > 0
+    second = policy.act(obs)  # the same frame again: the GRU memory changed the twist
+    assert not np.allclose(second[[0, 2, 3]], first[[0, 2, 3]])
+    policy.reset(mask=np.array([True, False, False, False]))
+    third = policy.act(obs)
+    np.testing.assert_allclose(third[0], first[0], rtol=1e-5, atol=1e-7)  # memory zeroed
+    assert not np.allclose(third[2:], first[2:])
+
+
+def test_a_few_graphdiffvs_steps_lower_its_loss_on_the_teacher():
+    net = _tiny("graphdiffvs")
+    assert isinstance(net.decoder, DiffusionDecoder)
+    obs = ServoEnv(32, "A", board="grid2x2", seed=4).reset()
+    x = obs_to_tensors(obs)
+    target = torch.as_tensor(pbvs_pose(obs.pose, 1.0)).float() / net.encoder.twist_scale(x)
+
+    def fixed_loss() -> float:  # the same flow times and noise before and after
+        torch.manual_seed(7)
+        with torch.no_grad():
+            return float(net.decoder.loss(net.encoder(x)[0], target))
+
+    start = fixed_loss()
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(120):
+        loss = net.decoder.loss(net.encoder(x)[0], target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert fixed_loss() < 0.7 * start
+
+
+def _cfg(**kw) -> SequenceConfig:
+    return SequenceConfig(backbone="graphdiffvs", frames=24, sampling=("A",), num_envs=3,
+                          tbptt=2, hidden=16, width=16, depth=1, warmup=1, eval_every=12,
+                          eval_trials=2, log_every=6, checkpoint_every=6, **kw)  # fmt: skip
+
+
+def test_sequence_trainer_resumes_a_killed_run(tmp_path, monkeypatch):
+    cfg = _cfg()
+    assert cfg.frames_per_update == 6 and cfg.total_updates == 4
+
+    def killed(self):
+        raise KeyboardInterrupt  # dies at the first validation, after the 6-frame checkpoint
+
+    monkeypatch.setattr(SequenceRun, "validate", killed)
+    with pytest.raises(KeyboardInterrupt):
+        SequenceRun(cfg, tmp_path, progress=False).train()
+    monkeypatch.undo()
+    run = SequenceRun(cfg, tmp_path, progress=False)
+    assert run.frames == 6 and run.learner.updates == 1  # picked up the checkpoint
+    saved = {k: v.clone() for k, v in run.learner.policy.state_dict().items()}
+    policy = run.train()
+    assert run.frames == 24 and run.learner.updates == 4
+    assert any(not torch.equal(saved[k], v) for k, v in run.learner.policy.state_dict().items())
+    log = json.loads((tmp_path / "log.json").read_text())
+    assert [r["frames"] for r in log["rows"]] == [6, 12, 18, 24]
+    assert "val_sr_A" in log["rows"][-1] and log["rows"][-1]["frames_per_s"] > 0
+    assert ServoPolicy.load(tmp_path / "policy").config() == policy.config()
+    with pytest.raises(ValueError, match="another config"):
+        SequenceRun(_cfg(seed=2), tmp_path, progress=False)
+
+
+def test_sequence_config_names_the_valid_choices():
+    with pytest.raises(ValueError, match="graphvs, graphdiffvs"):
+        SequenceConfig(backbone="corners")
+    with pytest.raises(ValueError, match="init_weights"):
+        SequenceConfig(init="cns")
+    with pytest.raises(ValueError, match="split evenly"):
+        SequenceConfig(num_envs=4, sampling=("A", "B", "C"))
+
+
+def test_compare_prints_table3_beside_the_paper():
+    result = compare({"graphvs": PBVS(), "graphdiffvs": Expert()}, ["A"], trials=3,
+                     progress=False)  # fmt: skip
+    assert [(r["method"], r["set"]) for r in result["rows"]] == [("graphvs", "A"),
+                                                                 ("graphdiffvs", "A")]
+    assert result["rows"][0]["paper"] == PAPER_TABLE3["graphvs"]["A"]
+    result["rows"][1].update(sr=0.0, te_cm=None, re_deg=None)  # a method with no success
+    text = format_table(result)
+    lines = text.splitlines()
+    assert "3 trials" in lines[0] and "SR %" in lines[1]
+    assert lines[3].split()[:4] == ["A", "graphvs", f"{result['rows'][0]['sr']:.0f}", "98"]
+    assert lines[4].split() == ["A", "graphdiffvs", "0", "100", "-", "0.19", "-", "0.14"]

@@ -1,0 +1,324 @@
+"""Training: the replay buffer, the collector's labels, the learner, configs and presets, and
+online / static runs that improve the policy, log, and resume after a kill."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from diffhead.adapters import ServoPolicy
+from diffhead.bench import evaluate
+from diffhead.sim import ServoEnv
+from diffhead.train import (
+    Collector,
+    Learner,
+    ReplayBuffer,
+    Run,
+    TrainConfig,
+    build_policy,
+    transition_specs,
+)
+from diffhead.train.presets import PRESETS, preset
+
+SPECS = {"id": ((), "int64"), "x": ((2, 3), "float32")}
+
+
+def _items(ids) -> dict[str, np.ndarray]:
+    """Transitions tagged 1, 2, ... (an unfilled slot reads id 0)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    return {"id": ids, "x": np.broadcast_to(ids[:, None, None], (len(ids), 2, 3)).astype("f4")}
+
+
+def _held(buf: ReplayBuffer) -> list[int]:
+    return sorted(buf.gather(np.arange(len(buf)))["id"].tolist())
+
+
+def _sampled(buf: ReplayBuffer, n: int = 2000) -> set[int]:
+    batch = buf.sample(n)
+    assert torch.equal(batch["x"][:, 0, 0].long(), batch["id"])  # rows stay aligned
+    return set(batch["id"].tolist())
+
+
+# ---------------------------------------------------------------- ReplayBuffer
+
+
+def test_buffer_partly_filled_samples_only_filled_slots():
+    buf = ReplayBuffer(10, SPECS, seed=0)
+    with pytest.raises(RuntimeError, match="empty"):
+        buf.sample(4)
+    buf.add(_items([1, 2, 3]))
+    assert len(buf) == 3 and buf.added == 3
+    assert _sampled(buf) == {1, 2, 3}  # never an unfilled (id 0) slot, every filled one
+    batch = buf.sample(5)
+    assert batch["x"].dtype == torch.float32 and batch["x"].shape == (5, 2, 3)
+    with pytest.raises(IndexError, match=r"\[0, 3\)"):
+        buf.gather(np.array([3]))
+
+
+def test_buffer_wraps_around_and_keeps_the_newest():
+    buf = ReplayBuffer(5, SPECS, seed=0)
+    buf.add(_items([1, 2, 3]))
+    buf.add(_items([4, 5, 6, 7]))  # wraps: 1 and 2 are overwritten
+    assert len(buf) == 5 and buf.added == 7
+    assert _held(buf) == [3, 4, 5, 6, 7] and _sampled(buf) == {3, 4, 5, 6, 7}
+    buf.add(_items([8]))  # overwrites the oldest (3)
+    assert _held(buf) == [4, 5, 6, 7, 8]
+
+
+def test_buffer_add_beyond_capacity_keeps_the_newest():
+    buf = ReplayBuffer(4, SPECS, seed=0)
+    buf.add(_items(range(1, 11)))  # one batch 2.5x the capacity, from an empty buffer
+    assert len(buf) == 4 and _held(buf) == [7, 8, 9, 10] and _sampled(buf) == {7, 8, 9, 10}
+    buf.add(_items([11]))
+    assert _held(buf) == [8, 9, 10, 11]  # 7 was the oldest
+    buf = ReplayBuffer(4, SPECS, seed=0)
+    buf.add(_items([1, 2, 3]))
+    buf.add(_items(range(4, 10)))  # beyond capacity from a cursor in the middle
+    assert _held(buf) == [6, 7, 8, 9] and _sampled(buf) == {6, 7, 8, 9}
+    buf.add(_items([10, 11]))
+    assert _held(buf) == [8, 9, 10, 11]
+
+
+def test_buffer_add_checks_names_and_shapes():
+    buf = ReplayBuffer(4, SPECS)
+    with pytest.raises(KeyError, match="missing \\['x'\\]"):
+        buf.add({"id": np.zeros(2, dtype=np.int64)})
+    with pytest.raises(ValueError, match=r"x must be \(n, 2, 3\)"):
+        buf.add({"id": np.zeros(2, dtype=np.int64), "x": np.zeros((2, 3, 2))})
+    with pytest.raises(ValueError, match=r"\(n, 2, 3\)"):
+        buf.add({"id": np.zeros(2, dtype=np.int64), "x": np.zeros((3, 2, 3))})
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(0, SPECS)
+
+
+def test_buffer_save_load_gives_the_same_next_batches(tmp_path):
+    buf = ReplayBuffer(6, SPECS, seed=3)
+    buf.add(_items(range(1, 9)))
+    buf.sample(7)  # move the generator
+    buf.save(tmp_path / "b.npz")
+    other = ReplayBuffer(6, SPECS, seed=99)
+    other.load(tmp_path / "b.npz")
+    assert (other.size, other.cursor, other.added) == (buf.size, buf.cursor, buf.added)
+    for _ in range(3):
+        a, b = buf.sample(16), other.sample(16)
+        assert all(torch.equal(a[k], b[k]) for k in SPECS)
+    buf.add(_items([20]))
+    other.add(_items([20]))
+    assert _held(other) == _held(buf) == [4, 5, 6, 7, 8, 20]
+    with pytest.raises(ValueError, match="different buffer"):
+        ReplayBuffer(7, SPECS).load(tmp_path / "b.npz")
+
+
+# ---------------------------------------------------------------- Collector and Learner
+
+
+def test_collector_labels_every_frame_with_the_expert_chunk():
+    horizon, b = 3, 4
+    collector = Collector(ServoEnv(b, "A"), None, horizon=horizon, seed=5)
+    twin = ServoEnv(b, "A")
+    obs = twin.reset(seed=5)
+    frames = collector.collect(steps=3)
+    specs = transition_specs(1, 4, horizon)
+    assert set(frames) == set(specs)
+    for k, (shape, _) in specs.items():
+        assert frames[k].shape == (3 * b, *shape), k
+    for t in range(3):  # the expert drives: the twin env replays it from its labels
+        rows = slice(t * b, (t + 1) * b)
+        chunk = twin.expert_chunk(horizon)
+        np.testing.assert_array_equal(frames["expert"][rows], chunk)
+        np.testing.assert_array_equal(frames["current"][rows], obs.current)
+        obs, _ = twin.step(chunk[:, 0])
+    buf = ReplayBuffer(64, specs)
+    buf.add(frames)
+    assert len(buf) == 3 * b
+
+
+def test_collector_draws_expert_driven_episodes_at_the_given_fraction():
+    policy = build_policy(TrainConfig(width=32, depth=1, horizon=2, frames=10, warmup_frames=0))
+    collector = Collector(ServoEnv(2000, "A"), policy, horizon=2, expert_fraction=0.3, seed=0)
+    assert abs(collector.by_expert.mean() - 0.3) < 0.04
+    assert Collector(ServoEnv(8, "A"), None).expert_fraction == 1.0  # no student: all expert
+    with pytest.raises(ValueError, match=r"expert_fraction must be in \[0, 1\]"):
+        Collector(ServoEnv(2, "A"), policy, expert_fraction=1.5)
+
+
+def test_learner_schedule_and_ema():
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 1)
+
+    class Quadratic(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = net
+
+        def loss(self, batch):
+            return (self.net(batch["x"]) ** 2).mean()
+
+    learner = Learner(Quadratic(), lr=1e-2, warmup=10, total_updates=110, ema_decay=0.5)
+    assert learner.lr_at(0) == pytest.approx(1e-3) and learner.lr_at(9) == pytest.approx(1e-2)
+    assert learner.lr_at(10) == pytest.approx(1e-2)
+    assert learner.lr_at(60) == pytest.approx(1e-2 * (0.1 + 0.9 * 0.5))
+    assert learner.lr_at(110) == learner.lr_at(500) == pytest.approx(1e-3)
+    ema_before = {k: v.clone() for k, v in learner.ema.state_dict().items()}
+    batch = {"x": torch.randn(8, 3)}
+    losses = [learner.update(batch) for _ in range(30)]
+    assert learner.updates == 30 and losses[-1] < losses[0]
+    assert learner.weights().keys() == learner.policy.state_dict().keys()
+    for k, v in learner.weights().items():  # the EMA lags behind the trained weights
+        live = learner.policy.state_dict()[k]
+        assert not torch.equal(v, live) and not torch.equal(v, ema_before[k])
+    assert learner.published() is learner.ema
+
+
+# ---------------------------------------------------------------- TrainConfig and presets
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [({"head": "mlp"}, "unknown head 'mlp'; valid: diffusion, regression"),
+     ({"objective": "score"}, "unknown objective 'score'; valid: flow, ddpm"),
+     ({"backbone": "resnet"}, "unknown backbone 'resnet'; valid: corners"),
+     ({"frames": 0}, "frames must be an int >= 1"),
+     ({"num_envs": 2.5}, "num_envs must be an int >= 1"),
+     ({"horizon": 4, "n_act": 5}, r"n_act must be in \[1, horizon=4\]"),
+     ({"expert_fraction": -0.1}, r"expert_fraction must be in \[0, 1\]"),
+     ({"lr": 0.0}, "lr must be > 0"),
+     ({"frames": 100, "warmup_frames": 100}, r"warmup_frames must be in \[0, frames\)")],
+)  # fmt: skip
+def test_train_config_errors_name_the_valid_choices(changes, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**changes)
+
+
+def test_train_config_rejects_an_unknown_sampling_set():
+    with pytest.raises(ValueError, match="A, B, C"):
+        TrainConfig(sampling="D")
+
+
+def test_train_config_round_trips_and_presets_cover_the_shipped_names():
+    cfg = TrainConfig(frames=1000, warmup_frames=10, with_pose=True, ema_decay=None)
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ValueError, match="unknown TrainConfig keys"):
+        TrainConfig.from_dict({**cfg.to_dict(), "epochz": 3})
+    assert cfg.total_updates == (1000 - 10) // cfg.frames_per_update
+    assert TrainConfig(static=True, frames=512, epochs=3, batch_size=64).total_updates == 24
+    names = {"diffusionvs", "diffusionvs-ddpm", "regression", "diffusionvs-pose",
+             "regression-pose"}  # fmt: skip
+    assert set(PRESETS) == names
+    assert preset("diffusionvs-ddpm").objective == "ddpm"
+    assert preset("regression-pose").head == "regression" and preset("regression-pose").with_pose
+    budget = {(p.frames, p.num_envs, p.width, p.depth, p.total_updates) for p in PRESETS.values()}
+    assert len(budget) == 1  # equal training budget for Table I
+    with pytest.raises(ValueError, match="unknown preset 'dvs'; valid: diffusionvs"):
+        preset("dvs")
+
+
+# ---------------------------------------------------------------- runs
+
+# A tiny online run that shows learning in ~10-20 s on 2 loaded cores. The "w/ Pose" input makes
+# the expert map nearly linear, so ~900 updates of a width-128 net already servo; without the
+# pose, this budget is far too small (measured: paper-criterion SR 0-10 %, primary 0 %).
+# The primary criterion (TE < 1 cm, RE < 1 deg) needs a longer run than a unit test allows
+# (measured 0-5 % on these episodes), so the test pins the paper's criterion (TE < 5 cm,
+# RE < 3 deg; measured 55-65 % for training seeds 0-2, 0 % untrained) and the mean final TE
+# over all episodes (measured 6-14x lower than untrained).
+TINY_ONLINE = TrainConfig(
+    head="diffusion", with_pose=True, frames=8192, num_envs=256, frames_per_update=8,
+    warmup_frames=1024, width=128, depth=2, horizon=1, batch_size=128, lr=3e-3,
+    ema_decay=None, expert_fraction=0.5, eval_every=10**9, eval_trials=4,
+    checkpoint_every=10**9,
+)  # fmt: skip
+
+
+def test_tiny_online_run_improves_success_over_the_untrained_policy(tmp_path):
+    untrained = evaluate(build_policy(TINY_ONLINE), "A", trials=20, seed=3, progress=False)
+    run = Run(TINY_ONLINE, tmp_path, progress=False)
+    policy = run.train()
+    assert run.frames == 8192 and run.learner.updates == TINY_ONLINE.total_updates == 896
+    trained = evaluate(policy, "A", trials=20, seed=3, progress=False)
+    assert untrained.sr_paper == 0.0
+    assert trained.sr_paper >= 0.3
+    assert trained.te_mean_all < 0.3 * untrained.te_mean_all
+    assert trained.feature_losses < untrained.feature_losses
+    # the run left a loadable policy and its logs
+    loaded = ServoPolicy.load(tmp_path / "policy")
+    assert loaded.meta["train"] == TINY_ONLINE.to_dict()
+    log = json.loads((tmp_path / "log.json").read_text())
+    assert log["config"] == TINY_ONLINE.to_dict() and log["rows"][-1]["frames"] == 8192
+    assert {"loss", "frames_per_s", "val_sr"} <= set(log["rows"][-1])
+    assert (tmp_path / "log.csv").read_text().splitlines()[0].count(",") >= 5
+
+
+class Killed(Exception):
+    pass
+
+
+class KilledAfterFirstCheckpoint(Run):
+    """A run that dies right after writing its first resume checkpoint."""
+
+    def _save_resume(self) -> None:
+        super()._save_resume()
+        raise Killed
+
+
+TINY_RESUME = TrainConfig(
+    frames=1024, num_envs=16, frames_per_update=8, warmup_frames=128, width=32, depth=1,
+    horizon=2, batch_size=32, ema_decay=0.9, eval_every=10**9, eval_trials=2,
+    checkpoint_every=256,
+)  # fmt: skip
+
+
+def test_resume_continues_the_step_count_and_gives_the_same_next_batch(tmp_path):
+    killed = KilledAfterFirstCheckpoint(TINY_RESUME, tmp_path, progress=False)
+    with pytest.raises(Killed):
+        killed.train()
+    assert killed.frames == 256 and killed.learner.updates == (256 - 128) // 8
+    resumed = Run(TINY_RESUME, tmp_path, progress=False)
+    assert resumed.frames == killed.frames
+    assert resumed.learner.updates == killed.learner.updates
+    for name, module in (("policy", "policy"), ("ema", "ema")):
+        ref = getattr(killed.learner, module).state_dict()
+        got = getattr(resumed.learner, module).state_dict()
+        assert all(torch.equal(ref[k], got[k]) for k in ref), name
+    ref_opt = killed.learner.optimizer.state_dict()["state"]
+    got_opt = resumed.learner.optimizer.state_dict()["state"]
+    assert ref_opt.keys() == got_opt.keys()
+    for i in ref_opt:
+        assert all(torch.equal(torch.as_tensor(ref_opt[i][k]), torch.as_tensor(got_opt[i][k]))
+                   for k in ref_opt[i])  # fmt: skip
+    assert len(resumed.buffer) == len(killed.buffer) == 256
+    assert resumed.buffer.cursor == killed.buffer.cursor
+    for _ in range(2):
+        a, b = killed.buffer.sample(32), resumed.buffer.sample(32)
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    resumed.train()  # continues to the end of the budget, not from zero
+    assert resumed.frames == 1024 and resumed.learner.updates == TINY_RESUME.total_updates
+    with pytest.raises(ValueError, match="another config"):
+        Run(TINY_RESUME.replace(lr=2 * TINY_RESUME.lr), tmp_path, progress=False)
+    again = Run(TINY_RESUME, tmp_path, progress=False)  # a finished run stays finished
+    assert (again.frames, again.learner.updates) == (1024, TINY_RESUME.total_updates)
+
+
+def test_static_run_collects_once_then_trains_epochs_and_resumes_without_recollecting(tmp_path):
+    cfg = TrainConfig(static=True, frames=256, num_envs=16, epochs=2, width=32, depth=1,
+                      horizon=2, batch_size=32, ema_decay=None, eval_trials=2)  # fmt: skip
+    killed = KilledAfterFirstCheckpoint(cfg, tmp_path, progress=False)
+    with pytest.raises(Killed):  # dies right after the dataset is saved
+        killed.train()
+    assert killed.frames == len(killed.buffer) == 256 and killed.learner.updates == 0
+    run = Run(cfg, tmp_path, progress=False)
+    assert run.frames == 256
+    held = run.buffer.gather(np.arange(256))
+    ref = killed.buffer.gather(np.arange(256))
+    assert all(torch.equal(held[k], ref[k]) for k in ref)
+    policy = run.train()
+    assert run.frames == 256 and run.learner.updates == cfg.total_updates == 16
+    losses = [r["loss"] for r in run.rows]
+    assert len(losses) == 2 and all(np.isfinite(losses))  # one log row per epoch
+    loaded = ServoPolicy.load(tmp_path / "policy")
+    obs = ServoEnv(3, "A", seed=4).reset()
+    policy.reset()
+    np.testing.assert_array_equal(loaded.act(obs), policy.act(obs))
