@@ -37,6 +37,7 @@ from diffhead.schedules import (
 from diffhead.serialization import load_checkpoint, load_state_dict_strict, save_checkpoint
 
 OBJECTIVES = ("flow", "ddpm", "regression")
+FLOW_PREDICTIONS = ("data", "velocity")
 SAMPLERS_OF = {"flow": ("euler",), "ddpm": ("ddim", "ddpm"), "regression": ()}
 DEFAULT_STEPS = {"euler": 4, "ddim": 10}  # "ddpm" runs all num_train_steps
 CHECKPOINT_FORMAT = "diffhead.head/1"
@@ -63,6 +64,14 @@ class HeadConfig:
         sampler: "euler" (flow), "ddim" | "ddpm" (ddpm); None resolves to the first of these.
         num_train_steps: K, DDPM training steps (cosine schedule).
         time_dim: sinusoidal time-embedding features.
+        prediction: flow only. "data" (default): the network predicts the clean action x_hat,
+            the sampler's velocity is v = (x_hat - z_t) / (1 - t), and the loss is
+            |x_hat - x|^2 = (1 - t)^2 |v_hat - (x - eps)|^2, the paper's velocity loss
+            weighted by (1 - t)^2. "velocity": the network predicts v = x - eps directly, the
+            paper's Algorithm 1 unweighted. With a deterministic expert the unweighted loss is
+            dominated by t near 1, where any error in x is amplified by 1 / (1 - t), and it
+            learns the servo map far more slowly (README, "Design choices"); the sampler never
+            queries t > 1 - 1/steps. None for ddpm and regression.
     """
 
     cond_dim: int
@@ -75,6 +84,7 @@ class HeadConfig:
     sampler: str | None = None
     num_train_steps: int = 100
     time_dim: int = 64
+    prediction: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("cond_dim", "action_dim", "horizon", "width", "num_train_steps", "time_dim"):
@@ -87,6 +97,14 @@ class HeadConfig:
                 f"unknown objective {self.objective!r}; valid: {', '.join(OBJECTIVES)}"
             )
         valid = SAMPLERS_OF[self.objective]
+        if self.objective == "flow":
+            prediction = "data" if self.prediction is None else self.prediction
+            if prediction not in FLOW_PREDICTIONS:
+                raise ValueError(f"unknown flow prediction {prediction!r}; valid: "
+                                 f"{', '.join(FLOW_PREDICTIONS)}")  # fmt: skip
+            object.__setattr__(self, "prediction", prediction)
+        elif self.prediction is not None:
+            raise ValueError(f"prediction applies to flow only, not {self.objective!r}")
         if self.objective == "regression":
             if self.sampler is not None or self.steps is not None:
                 raise ValueError("a regression head has no sampler or steps; leave them None")
@@ -228,11 +246,12 @@ class DiffusionHead(ActionHead):
         sampler: str | None = None,
         num_train_steps: int = 100,
         time_dim: int = 64,
+        prediction: str | None = None,
     ) -> None:
         super().__init__()
         config = HeadConfig(
             cond_dim, action_dim, horizon, objective, width, depth, steps, sampler,
-            num_train_steps, time_dim,
+            num_train_steps, time_dim, prediction,
         )  # fmt: skip
         if config.objective == "regression":
             raise ValueError("objective 'regression' is RegressionHead; valid here: flow, ddpm")
@@ -255,7 +274,7 @@ class DiffusionHead(ActionHead):
         if self.schedule is None:
             t = torch.rand(B, generator=generator, dtype=x.dtype, device=x.device)
             pred = self.denoiser(flow_interpolate(x, eps, t), t, cond)
-            return F.mse_loss(pred, x - eps)
+            return F.mse_loss(pred, x if self.config.prediction == "data" else x - eps)
         K = self.schedule.num_steps
         k = torch.randint(0, K, (B,), generator=generator, device=x.device)
         a_k = self.schedule.add_noise(x, eps, k)
@@ -292,7 +311,13 @@ class DiffusionHead(ActionHead):
         den = self.denoiser
         if self.schedule is None:
             c, w, temb = den.prepare(cond, flow_times(steps).to(device, dtype))
-            z = euler_integrate(lambda z, i: den.step(z, c, w, temb[i]), z, steps)
+            if cfg.prediction == "data":  # v = (x_hat - z) / (1 - t_i), t_i = i / steps
+                def velocity(z, i):
+                    return (den.step(z, c, w, temb[i]) - z).mul_(steps / (steps - i))
+            else:
+                def velocity(z, i):
+                    return den.step(z, c, w, temb[i])
+            z = euler_integrate(velocity, z, steps)
         else:
             coef = self.schedule.coefficients(sampler, steps)
             t = torch.tensor(coef.k, dtype=dtype, device=device) / cfg.num_train_steps
@@ -360,5 +385,5 @@ def build_head(config: HeadConfig) -> ActionHead:
     return DiffusionHead(
         c.cond_dim, c.action_dim, c.horizon, objective=c.objective, width=c.width,
         depth=c.depth, steps=c.steps, sampler=c.sampler, num_train_steps=c.num_train_steps,
-        time_dim=c.time_dim,
+        time_dim=c.time_dim, prediction=c.prediction,
     )  # fmt: skip
