@@ -21,12 +21,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .graph_layers import AttentionPool, ClusterEncoder, GraphConvGRUCell, PERConv, mlp
+
+if TYPE_CHECKING:
+    from diffhead.adapters import ServoPolicy
 
 _POS_CHANNELS = 2  # cluster positions are the desired normalized (x, y) of the centre points
 
@@ -92,6 +96,12 @@ def cluster_points(desired: Tensor, max_clusters: int = 16) -> tuple[Tensor, Ten
     return assign, centres, exists
 
 
+def _check_type(cfg: dict, who: str) -> None:
+    if cfg.get("type") != "graphvs":
+        raise ValueError(f"{who}.from_config needs a config of type 'graphvs', got "
+                         f"{cfg.get('type')!r}")
+
+
 def _as_tensor(obs: dict[str, Tensor], key: str, shape: tuple[int, ...]) -> Tensor:
     if key not in obs or obs[key] is None:
         raise KeyError(f"GraphVS needs obs[{key!r}] of shape {shape}; keys given: {sorted(obs)}")
@@ -118,6 +128,7 @@ class GraphVSEncoder(nn.Module):
     """
 
     n_obs = 1
+    stateful = True  # ServoPolicy runs it on every frame to carry the GRU memory
 
     def __init__(self, hidden: int = 128, max_clusters: int = 16) -> None:
         super().__init__()
@@ -134,6 +145,19 @@ class GraphVSEncoder(nn.Module):
     @property
     def feature_dim(self) -> int:
         return self.hidden
+
+    def config(self) -> dict:
+        """JSON config for `from_config` (ServoPolicy checkpoints, encoder type "graphvs")."""
+        return {"type": "graphvs", "hidden": self.hidden, "max_clusters": self.max_clusters}
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> GraphVSEncoder:
+        _check_type(cfg, "GraphVSEncoder")
+        return cls(hidden=int(cfg["hidden"]), max_clusters=int(cfg["max_clusters"]))
+
+    def can_act(self, valid: Tensor) -> Tensor:
+        """(B,) bool: GraphVS acts on any subset of the points, so it needs at least one seen."""
+        return torch.as_tensor(valid, dtype=torch.bool).any(dim=-1)
 
     def reset_state(self, state: GraphVSState | None, mask: Tensor) -> GraphVSState | None:
         """Mark the envs in `mask` (B,) bool as starting a new target: memory zeroed now, graph
@@ -189,6 +213,14 @@ class GraphVSEncoder(nn.Module):
     def forward(
         self, obs: dict[str, Tensor], state: GraphVSState | None = None
     ) -> tuple[Tensor, GraphVSState]:
+        return self.backbone(*self.encode(obs, state))
+
+    def encode(
+        self, obs: dict[str, Tensor], state: GraphVSState | None = None
+    ) -> tuple[Tensor, Tensor, Tensor, GraphVSState]:
+        """CNS's encoder stage: (cluster features f (B, C, F), desired centre positions
+        pos (B, C, 2), seen (B, C) bool, state with the graph built). `forward` =
+        `backbone(*encode(obs, state))`; the two halves are separate for timing."""
         current = torch.as_tensor(obs["current"]) if "current" in obs else None
         if current is None or current.ndim != 4 or current.shape[-1] != 2:
             got = None if current is None else tuple(current.shape)
@@ -216,9 +248,13 @@ class GraphVSEncoder(nn.Module):
         f = self.clusters(
             q_cur, q_des, centres.reshape(-1), point_edges, seen.reshape(-1), single_source=c == n
         )
-        f = f.view(b, c, -1)
-        pos = q_des[centres]  # (B, C, 2) desired position of each cluster centre
+        return f.view(b, c, -1), q_des[centres], seen, state
 
+    def backbone(
+        self, f: Tensor, pos: Tensor, seen: Tensor, state: GraphVSState
+    ) -> tuple[Tensor, GraphVSState]:
+        """CNS's backbone and pool: PERConv -> GRU -> PERConv -> AttentionPool (see the class
+        docstring) on the output of `encode`. Returns (feature (B, F), state with new memory)."""
         x = torch.relu(self.conv0(f, pos, seen, state.exists))
         h = self.gru(state.hidden, x, pos, state.exists, seen)
         y = torch.relu(self.conv1(h, pos, seen, state.exists))
@@ -251,6 +287,19 @@ class GraphVSDecoder(nn.Module):
         self.direction = mlp(hidden, hidden, 6)
         self.norm_logit = mlp(hidden, hidden, 1)
         self.norm_weight = norm_weight
+
+    @property
+    def in_features(self) -> int:
+        return self.direction[0].in_features
+
+    def config(self) -> dict:
+        """JSON config for `from_config` (ServoPolicy checkpoints, decoder type "graphvs")."""
+        return {"type": "graphvs", "hidden": self.in_features, "norm_weight": self.norm_weight}
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> GraphVSDecoder:
+        _check_type(cfg, "GraphVSDecoder")
+        return cls(hidden=int(cfg["hidden"]), norm_weight=float(cfg["norm_weight"]))
 
     def raw(self, feature: Tensor) -> tuple[Tensor, Tensor]:
         """(dir (B, 6), norm logit l (B, 1)) before the transform."""
@@ -359,3 +408,34 @@ class GraphVS(nn.Module):
             )
         net.load_state_dict(mapped, strict=True)
         return net
+
+
+def graphdiffvs(
+    hidden: int = 128, max_clusters: int = 16, objective: str = "flow", **head_kwargs
+) -> GraphVS:
+    """GraphDiffVS: a GraphVS whose decoder is replaced, in one `retrofit` call, by a
+    DiffusionDecoder (output "twist", default VelocityCodec) on the pooled (B, hidden) feature.
+
+    The codec's default magnitude range [1e-4, 5] covers the distance-normalized teacher
+    (straight-line PBVS at gain 1: |v| / d <= 4.1 and |w| <= pi over Sets A, B, C).
+    `head_kwargs` go to DiffusionHead (width, depth, steps, ...)."""
+    from diffhead.adapters import retrofit
+
+    return retrofit(GraphVS(hidden, max_clusters), "decoder", objective=objective, **head_kwargs)
+
+
+def graphvs_policy(
+    net: nn.Module, *, board: dict | None = None, seed: int = 0, meta: dict | None = None
+) -> ServoPolicy:
+    """GraphVS or GraphDiffVS (`net.encoder` a GraphVSEncoder, `net.decoder` any decoder) as a
+    ServoPolicy: horizon 1 (n_act = 1), the GRU memory carried by the policy between steps.
+
+    board: the TagBoard config dict the net servos on (e.g. `BOARD_PRESETS["grid2x2"]
+    .to_dict()`), read by `evaluate`. The policy shares the net's modules (no copy)."""
+    from diffhead.adapters import ServoPolicy
+
+    encoder = getattr(net, "encoder", None)
+    if not isinstance(encoder, GraphVSEncoder):
+        raise TypeError(f"graphvs_policy needs net.encoder to be a GraphVSEncoder, got "
+                        f"{type(encoder).__name__}")
+    return ServoPolicy(encoder, net.decoder, n_act=1, board=board, seed=seed, meta=meta)

@@ -48,11 +48,15 @@ class Learner:
         return self.lr * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress)))
 
     def update(self, batch: dict[str, torch.Tensor]) -> float:
-        """One gradient step on `batch`; returns the loss."""
+        """One gradient step on `policy.loss(batch)`; returns the loss."""
+        self.policy.train()
+        return self.step(self.policy.loss(batch))
+
+    def step(self, loss: torch.Tensor) -> float:
+        """One gradient step on a loss the caller computed (e.g. over a truncated-BPTT window,
+        a scalar with a graph to this learner's policy); returns it."""
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr_at(self.updates)
-        self.policy.train()
-        loss = self.policy.loss(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip)

@@ -21,7 +21,11 @@ counters: a killed run started again with the same folder and config continues).
 
 Initialization (`init`): "scratch" or "cns". The comparison is fair either way as long as both
 arms use the same: with "cns" both start from the official CNS encoder + backbone (GraphVS
-keeps CNS's decoder too; GraphDiffVS's diffusion head starts from random). See `INIT_NOTE`.
+keeps CNS's decoder too; GraphDiffVS's diffusion head starts from random). The shipped Table III
+pair uses "cns": in a probe (40k frames, 1 thread, validation seed 1, 20 episodes per set)
+GraphVS from CNS reached SR 55 / 50 / 25 % on A / B / C and a window loss of 3.5, from scratch
+0 / 0 / 0 % and 6.2; at the budgets this machine allows, random init leaves both arms far from
+servoing, so the head comparison would measure nothing. See `INIT_NOTE`.
 """
 
 from __future__ import annotations
@@ -36,7 +40,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 from tqdm.auto import tqdm
 
 from diffhead.adapters import ServoPolicy, obs_to_tensors
@@ -197,26 +200,6 @@ def _cat(parts: list[ServoObs]) -> ServoObs:
                        for f in dataclasses.fields(ServoObs)})  # fmt: skip
 
 
-class SequenceLearner(Learner):
-    """`Learner` (AdamW, warm-up + cosine LR, EMA, resume tensors) stepping on a loss that
-    the caller computed over a truncated-BPTT window."""
-
-    def step(self, loss: torch.Tensor) -> float:
-        """One gradient step on `loss` (a scalar with a graph to this learner's policy)."""
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.lr_at(self.updates)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip)
-        self.optimizer.step()
-        if self.ema is not None:
-            with torch.no_grad():
-                for e, p in zip(self.ema.parameters(), self.policy.parameters(), strict=True):
-                    e.lerp_(p, 1.0 - self.ema_decay)
-        self.updates += 1
-        return float(loss.detach())
-
-
 class SequenceRun:
     """One sequence-training run in a folder (resumes what is there)."""
 
@@ -224,7 +207,7 @@ class SequenceRun:
         self.cfg, self.out, self.progress = cfg, Path(out), progress
         self.out.mkdir(parents=True, exist_ok=True)
         self.policy = build_graph_policy(cfg)
-        self.learner = SequenceLearner(
+        self.learner = Learner(
             self.policy, lr=cfg.lr, weight_decay=cfg.weight_decay, warmup=cfg.warmup,
             total_updates=cfg.total_updates, grad_clip=cfg.grad_clip, ema_decay=cfg.ema_decay)
         self.frames, self.rows = 0, []

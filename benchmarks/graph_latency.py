@@ -1,0 +1,96 @@
+"""Per-step latency of GraphVS and GraphDiffVS at batch 1, one thread (paper Table IV).
+
+Parts, each timed separately on the same Set-A observation of the 2x2 board (16 corners),
+with the GRU memory carried as in a servo loop (the graph is built once per target):
+  encoder   `GraphVSEncoder.encode` (point -> cluster transformer, both images)
+  backbone  `GraphVSEncoder.backbone` (PERConv -> graph-conv GRU -> PERConv + attention pool)
+  head      GraphVS's decoder (two MLPs) or GraphDiffVS's DiffusionDecoder.sample (flow,
+            its default 4 Euler steps), both to a (1, 6) twist
+Median over `--reps` calls after warm-up, eager PyTorch, untrained weights (latency does not
+depend on them).
+
+    .venv/bin/python benchmarks/graph_latency.py   # -> benchmarks/results/graph_latency.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffhead.adapters import obs_to_tensors
+from diffhead.backbones.graphvs import GraphVS, graphdiffvs
+from diffhead.sim import ServoEnv
+
+RESULTS = Path(__file__).resolve().parents[1] / "benchmarks/results/graph_latency.json"
+PAPER_MS = {"encoder": 1.24, "backbone": 1.39, "diffusion": 7.58}
+
+
+def median_ms(fn, reps: int, warmup: int = 50) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
+
+
+@torch.no_grad()
+def measure_net(net: torch.nn.Module, x: dict[str, torch.Tensor], reps: int) -> dict:
+    """Median ms of encoder, backbone, head (and their sum, and one full forward)."""
+    enc, dec = net.encoder, net.decoder
+    _, state = enc(x, None)  # the graph of this target, built once
+    f, pos, seen, state = enc.encode(x, state)
+    feature, _ = enc.backbone(f, pos, seen, state)
+    head = dec.sample if hasattr(dec, "sample") else dec
+    parts = {
+        "encoder": median_ms(lambda: enc.encode(x, state), reps),
+        "backbone": median_ms(lambda: enc.backbone(f, pos, seen, state), reps),
+        "head": median_ms(lambda: head(feature), reps),
+    }
+    parts["total"] = sum(parts.values())
+    parts["full_step"] = median_ms(lambda: net(x, state), reps)
+    return {"ms": parts, "params": sum(p.numel() for p in net.parameters())}
+
+
+def measure(reps: int, seed: int) -> dict:
+    torch.manual_seed(seed)
+    x = obs_to_tensors(ServoEnv(1, "A", board="grid2x2", seed=seed).reset())
+    diff = graphdiffvs().eval()
+    out = {"graphvs": measure_net(GraphVS().eval(), x, reps),
+           "graphdiffvs": measure_net(diff, x, reps)}
+    out["graphdiffvs"]["head_steps"] = diff.decoder.head.config.steps
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--reps", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    result = {
+        "batch": 1, "threads": 1, "board": "grid2x2 (16 corners)", "reps": args.reps,
+        "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
+        "paper_table4_ms": PAPER_MS, "target_total_ms_graphdiffvs": 3.0,
+        **measure(args.reps, args.seed),
+    }  # fmt: skip
+    result["graphdiffvs_within_target"] = result["graphdiffvs"]["ms"]["total"] <= 3.0
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    for name in ("graphvs", "graphdiffvs"):
+        ms = result[name]["ms"]
+        print(f"{name:12s} " + "  ".join(f"{k} {v:.3f} ms" for k, v in ms.items()))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
