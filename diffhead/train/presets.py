@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from .config import TrainConfig
 
-_BASE = TrainConfig(frames=1_000_000, num_envs=128, frames_per_update=32, eval_every=100_000)
+_BASE = TrainConfig(frames=600_000, num_envs=128, frames_per_update=32, eval_every=100_000)
 
 PRESETS: dict[str, TrainConfig] = {
     "diffusionvs": _BASE,

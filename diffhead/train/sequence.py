@@ -30,9 +30,7 @@ servoing, so the head comparison would measure nothing. See `INIT_NOTE`.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -46,11 +44,11 @@ from diffhead.adapters import ServoPolicy, obs_to_tensors
 from diffhead.backbones.graphvs import GraphVS, graphdiffvs, graphvs_policy
 from diffhead.control import pbvs_pose
 from diffhead.obs import ServoObs
-from diffhead.serialization import load_checkpoint, save_checkpoint
 from diffhead.sim import BOARD_PRESETS, ServoEnv
 
 from .collect import SUCCESS_RE, SUCCESS_TE
 from .learn import Learner
+from .runlog import load_resume, publish, save_resume, write_log
 
 SEQUENCE_BACKBONES = ("graphvs", "graphdiffvs")
 INITS = ("scratch", "cns")
@@ -299,36 +297,22 @@ class SequenceRun:
         if evaluate_now:
             row.update(self.validate())
         self.rows.append(row)
-        (self.out / "log.json").write_text(json.dumps(
-            {"config": self.cfg.to_dict(), "rows": self.rows}, indent=2) + "\n")
-        keys = sorted({k for r in self.rows for k in r})
-        with open(self.out / "log.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=keys)
-            writer.writeheader()
-            writer.writerows(self.rows)
+        write_log(self.out, self.cfg.to_dict(), self.rows)
         return row
 
     def _save_resume(self) -> None:
-        state = {"config": self.cfg.to_dict(), "frames": self.frames, "rows": self.rows,
-                 "elapsed_s": time.perf_counter() - self.started}  # fmt: skip
-        save_checkpoint(self.out / "resume" / "learner", self.learner.state_tensors(), state)
+        save_resume(self.out, self.learner, self.cfg.to_dict(), self.frames, self.rows,
+                    time.perf_counter() - self.started)  # fmt: skip
 
     def _resume(self) -> None:
-        path = self.out / "resume" / "learner"
-        if not path.with_suffix(".json").is_file():
+        state = load_resume(self.out, self.learner, self.cfg.to_dict())
+        if state is None:
             return
-        tensors, state = load_checkpoint(path)
-        if state["config"] != self.cfg.to_dict():
-            raise ValueError(f"{path.parent} belongs to a run with another config; use a new "
-                             "--out folder or the same config")  # fmt: skip
-        self.learner.load_state_tensors(tensors)
         self.frames, self.rows = int(state["frames"]), list(state["rows"])
         self.started -= float(state["elapsed_s"])
 
     def finish(self) -> ServoPolicy:
-        policy = self.learner.published().eval()
-        policy.meta = {"train": self.cfg.to_dict(), "final": self.rows[-1] if self.rows else {}}
-        policy.save(self.out / "policy")
+        policy = publish(self.out, self.learner, self.cfg.to_dict(), self.rows)
         self._save_resume()
         return policy
 

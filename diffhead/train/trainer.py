@@ -12,8 +12,6 @@ A run writes into its output folder:
 from __future__ import annotations
 
 import copy
-import csv
-import json
 import time
 from pathlib import Path
 
@@ -24,13 +22,13 @@ from tqdm.auto import tqdm
 from diffhead.adapters import DiffusionDecoder, RegressionDecoder, ServoPolicy
 from diffhead.backbones.corners import CornerEncoder
 from diffhead.heads import DiffusionHead, RegressionHead
-from diffhead.serialization import load_checkpoint, save_checkpoint
 from diffhead.sim import ServoEnv
 
 from .buffer import ReplayBuffer
 from .collect import Collector, transition_specs
 from .config import TrainConfig
 from .learn import Learner
+from .runlog import load_resume, publish, save_resume, write_log
 
 
 def build_policy(cfg: TrainConfig, n_points: int = 4) -> ServoPolicy:
@@ -174,42 +172,24 @@ class Run:
         self.rows.append(row)
         bar.set_postfix({k: round(v, 4) for k, v in row.items()
                          if k in ("loss", "val_sr") and v is not None})  # fmt: skip
-        self._write_log()
-
-    def _write_log(self) -> None:
-        (self.out / "log.json").write_text(json.dumps(
-            {"config": self.cfg.to_dict(), "rows": self.rows}, indent=2) + "\n")
-        keys = sorted({k for r in self.rows for k in r})
-        with open(self.out / "log.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=keys)
-            writer.writeheader()
-            writer.writerows(self.rows)
+        write_log(self.out, self.cfg.to_dict(), self.rows)
 
     def _save_resume(self) -> None:
-        folder = self.out / "resume"
-        state = {"config": self.cfg.to_dict(), "frames": self.frames, "rows": self.rows,
-                 "elapsed_s": time.perf_counter() - self.started}  # fmt: skip
-        folder.mkdir(exist_ok=True)
-        self.buffer.save(folder / "buffer.npz")
-        save_checkpoint(folder / "learner", self.learner.state_tensors(), state)
+        (self.out / "resume").mkdir(exist_ok=True)
+        self.buffer.save(self.out / "resume" / "buffer.npz")  # before the learner: see _resume
+        save_resume(self.out, self.learner, self.cfg.to_dict(), self.frames, self.rows,
+                    time.perf_counter() - self.started)  # fmt: skip
 
     def _resume(self) -> None:
-        folder = self.out / "resume"
-        if not (folder / "learner.json").is_file():
+        state = load_resume(self.out, self.learner, self.cfg.to_dict())
+        if state is None:
             return
-        tensors, state = load_checkpoint(folder / "learner")
-        if state["config"] != self.cfg.to_dict():
-            raise ValueError(f"{folder} belongs to a run with another config; use a new --out "
-                             "folder or the same config")  # fmt: skip
-        self.learner.load_state_tensors(tensors)
-        self.buffer.load(folder / "buffer.npz")
+        self.buffer.load(self.out / "resume" / "buffer.npz")
         self.frames, self.rows = int(state["frames"]), list(state["rows"])
         self.started -= float(state["elapsed_s"])
 
     def finish(self) -> ServoPolicy:
-        policy = self.learner.published()
-        policy.meta = {"train": self.cfg.to_dict(), "final": self.rows[-1] if self.rows else {}}
-        policy.save(self.out / "policy")
+        policy = publish(self.out, self.learner, self.cfg.to_dict(), self.rows)
         self._save_resume()
         return policy
 
