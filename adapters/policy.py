@@ -122,6 +122,16 @@ class ServoPolicy(nn.Module):
         self._next: np.ndarray | None = None  # (B,) index of the next queued twist
         self._state = None  # the encoder's recurrent state, None = new targets
 
+    def __repr__(self) -> str:
+        head = getattr(self.decoder, "head", None)
+        what = type(self.decoder).__name__
+        if head is not None:
+            c = head.config
+            what += f"({c.objective}" + (f", {c.sampler} {c.steps}" if c.steps else "") + ")"
+        name = self.meta.get("name")
+        return (f"ServoPolicy({name + ': ' if name else ''}{type(self.encoder).__name__}, {what}, "
+                f"horizon={self.horizon}, n_act={self.n_act})")
+
     @property
     def n_obs(self) -> int:
         return int(self.encoder.n_obs)
@@ -245,4 +255,5 @@ class ServoPolicy(nn.Module):
         tensors, cfg = load_checkpoint(name_or_path)
         policy = cls.from_config(cfg)
         load_state_dict_strict(policy, tensors)
+        policy.meta.setdefault("name", Path(str(name_or_path)).name)
         return policy.eval()
