@@ -128,7 +128,7 @@ class ServoPolicy(nn.Module):
         if head is not None:
             c = head.config
             what += f"({c.objective}" + (f", {c.sampler} {c.steps}" if c.steps else "") + ")"
-        name = self.meta.get("name")
+        name = getattr(self, "name", None)
         return (f"ServoPolicy({name + ': ' if name else ''}{type(self.encoder).__name__}, {what}, "
                 f"horizon={self.horizon}, n_act={self.n_act})")
 
@@ -255,5 +255,5 @@ class ServoPolicy(nn.Module):
         tensors, cfg = load_checkpoint(name_or_path)
         policy = cls.from_config(cfg)
         load_state_dict_strict(policy, tensors)
-        policy.meta.setdefault("name", Path(str(name_or_path)).name)
+        policy.name = Path(str(name_or_path)).name  # for repr and reports; not saved
         return policy.eval()
