@@ -29,6 +29,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     }.items() if v is not None}  # fmt: skip
     if args.with_pose:
         changes["with_pose"] = True
+    if args.no_error_features:
+        changes["with_error"] = False
+    if args.prediction:
+        changes["prediction"] = args.prediction
     if args.static:
         changes["static"] = True
     cfg = cfg.replace(**changes)
@@ -139,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--objective", choices=["flow", "ddpm"])
     t.add_argument("--with-pose", action="store_true", help="append the true relative pose")
     t.add_argument("--static", action="store_true", help="static dataset baseline (Table V)")
+    t.add_argument("--no-error-features", action="store_true",
+                   help="condition on the paper's eq. 5 [x_c, x_d] only")
+    t.add_argument("--prediction", choices=["data", "velocity"],
+                   help="flow head output (default data; velocity = Algorithm 1 unweighted)")
     t.add_argument("--epochs", type=int, help="static: passes over the dataset")
     t.add_argument("--frames", type=int, help="frame budget (labelled frames collected)")
     t.add_argument("--set", choices=["A", "B", "C"], help="sampling set to train on")

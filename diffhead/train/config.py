@@ -27,6 +27,7 @@ class TrainConfig:
     objective: str = "flow"
     with_pose: bool = False
     with_error: bool = True
+    prediction: str | None = None
     static: bool = False
     frames: int = 1_000_000
     sampling: str = "A"
@@ -71,6 +72,8 @@ class TrainConfig:
             raise ValueError(f"n_act must be in [1, horizon={self.horizon}], got {self.n_act}")
         if not 0.0 <= self.expert_fraction <= 1.0:
             raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
+        if self.prediction is not None and (self.head, self.objective) != ("diffusion", "flow"):
+            raise ValueError("prediction applies to the flow diffusion head only")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.warmup_frames < 0 or (self.warmup_frames >= self.frames and not self.static):

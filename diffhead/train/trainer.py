@@ -38,7 +38,8 @@ def build_policy(cfg: TrainConfig, n_points: int = 4) -> ServoPolicy:
                             with_pose=cfg.with_pose)
     if cfg.head == "diffusion":
         head = DiffusionHead(encoder.feature_dim, horizon=cfg.horizon, objective=cfg.objective,
-                             width=cfg.width, depth=cfg.depth, steps=cfg.steps)  # fmt: skip
+                             width=cfg.width, depth=cfg.depth, steps=cfg.steps,
+                             prediction=cfg.prediction)  # fmt: skip
         decoder = DiffusionDecoder(head)
     else:
         head = RegressionHead(encoder.feature_dim, horizon=cfg.horizon, width=cfg.width,
