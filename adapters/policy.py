@@ -179,8 +179,12 @@ class ServoPolicy(nn.Module):
             feature, self._state = self.encoder(x, self._state)
         if need.any():
             idx = torch.from_numpy(np.flatnonzero(need))
-            sub = {k: v[idx] for k, v in x.items()}
-            feat = feature[idx] if stateful else self.encoder(sub, None)[0]
+            every = bool(need.all())  # the common case: no subset copies
+            sub = x if every else {k: v[idx] for k, v in x.items()}
+            if stateful:
+                feat = feature if every else feature[idx]
+            else:
+                feat = self.encoder(sub, None)[0]
             chunk = self._sample(feat) * self.encoder.twist_scale(sub)[:, None, :]
             self._queue[need] = chunk[:, : self.n_act].double().numpy()
             self._next[need] = 0
