@@ -17,11 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
+from _common import median_ms
 
 from diffhead.adapters import obs_to_tensors
 from diffhead.backbones.graphvs import GraphVS, graphdiffvs
@@ -31,15 +30,6 @@ RESULTS = Path(__file__).resolve().parents[1] / "benchmarks/results/graph_latenc
 PAPER_MS = {"encoder": 1.24, "backbone": 1.39, "diffusion": 7.58}
 
 
-def median_ms(fn, reps: int, warmup: int = 50) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
 
 
 @torch.no_grad()
@@ -51,12 +41,12 @@ def measure_net(net: torch.nn.Module, x: dict[str, torch.Tensor], reps: int) -> 
     feature, _ = enc.backbone(f, pos, seen, state)
     head = dec.sample if hasattr(dec, "sample") else dec
     parts = {
-        "encoder": median_ms(lambda: enc.encode(x, state), reps),
-        "backbone": median_ms(lambda: enc.backbone(f, pos, seen, state), reps),
-        "head": median_ms(lambda: head(feature), reps),
+        "encoder": median_ms(lambda: enc.encode(x, state), reps, warmup=50),
+        "backbone": median_ms(lambda: enc.backbone(f, pos, seen, state), reps, warmup=50),
+        "head": median_ms(lambda: head(feature), reps, warmup=50),
     }
     parts["total"] = sum(parts.values())
-    parts["full_step"] = median_ms(lambda: net(x, state), reps)
+    parts["full_step"] = median_ms(lambda: net(x, state), reps, warmup=50)
     return {"ms": parts, "params": sum(p.numel() for p in net.parameters())}
 
 

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import torch
+from _common import median_ms
 
 from diffhead import DiffusionHead, RegressionHead
 
@@ -31,15 +32,6 @@ SAMPLERS = [  # (label, objective, sample kwargs, steps)
 ]
 
 
-def median_ms(fn, reps: int, warmup: int = 5) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
 
 
 def paired_median_ms(fn, bare, steps: int, reps: int) -> tuple[float, float]:
