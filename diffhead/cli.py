@@ -15,6 +15,11 @@ def _threads(n: int | None) -> None:
         torch.set_num_threads(n)
 
 
+def _saved(out: str, policy) -> None:
+    print(f"saved {Path(out) / 'policy'}.safetensors/.json; "
+          f"last log row: {json.dumps(policy.meta.get('final', {}))}")  # fmt: skip
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     if args.backbone in ("graphvs", "graphdiffvs"):
         return _cmd_train_sequence(args)
@@ -37,9 +42,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         changes["static"] = True
     cfg = cfg.replace(**changes)
     _threads(args.threads)
-    policy = train(cfg, args.out, progress=not args.quiet)
-    print(f"saved {Path(args.out) / 'policy'}.safetensors/.json; "
-          f"last log row: {json.dumps(policy.meta.get('final', {}))}")  # fmt: skip
+    _saved(args.out, train(cfg, args.out, progress=not args.quiet))
     return 0
 
 
@@ -54,9 +57,7 @@ def _cmd_train_sequence(args: argparse.Namespace) -> int:
         changes["init"] = "cns"
     cfg = SequenceConfig(backbone=args.backbone, **changes)
     _threads(args.threads)
-    policy = train_sequence(cfg, args.out, progress=not args.quiet)
-    print(f"saved {Path(args.out) / 'policy'}.safetensors/.json; "
-          f"last log row: {json.dumps(policy.meta.get('final', {}))}")  # fmt: skip
+    _saved(args.out, train_sequence(cfg, args.out, progress=not args.quiet))
     return 0
 
 

@@ -14,7 +14,6 @@ in 10 steps; `sampler="ddpm"` runs the ancestral sampler over all K = 100 steps.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from diffhead._checks import check_tensor
+from diffhead._config import DictConfig
 from diffhead.denoiser import Denoiser, RegressionTrunk
 from diffhead.schedules import (
     CosineSchedule,
@@ -50,7 +50,7 @@ def _default_steps(sampler: str, num_train_steps: int) -> int:
 
 
 @dataclass(frozen=True)
-class HeadConfig:
+class HeadConfig(DictConfig):
     """Everything needed to rebuild a head (its weights aside).
 
     Attributes:
@@ -119,20 +119,6 @@ class HeadConfig:
         steps = _default_steps(sampler, self.num_train_steps) if self.steps is None else self.steps
         _check_steps(steps, sampler, self.num_train_steps)
         object.__setattr__(self, "steps", steps)
-
-    def to_dict(self) -> dict:
-        """JSON-ready dict; `HeadConfig.from_dict(c.to_dict()) == c`."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> HeadConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(
-                f"unknown HeadConfig keys {sorted(unknown)}; valid: {', '.join(sorted(names))}"
-            )
-        return cls(**d)
 
 
 def _check_int(name: str, value: object, minimum: int) -> None:

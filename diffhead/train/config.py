@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
+from diffhead._config import DictConfig
 from diffhead.sim.sampling import SAMPLING_SETS
 
 BACKBONES = ("corners",)
@@ -13,7 +13,7 @@ OBJECTIVES = ("flow", "ddpm")
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(DictConfig):
     """A training run (online by default, paper Algorithm 1; `static=True` for the baseline).
 
     Budget: `frames` labelled frames are collected in total (online: while the student acts;
@@ -97,16 +97,4 @@ class TrainConfig:
             return max(1, self.epochs * self.frames // self.batch_size)
         return max(1, (self.frames - self.warmup_frames) // self.frames_per_update)
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown TrainConfig keys {sorted(unknown)}")
-        return cls(**d)
-
-    def replace(self, **changes) -> TrainConfig:
-        return dataclasses.replace(self, **changes)

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from diffhead._config import DictConfig
 from diffhead.adapters import ServoPolicy, obs_to_tensors
 from diffhead.backbones.graphvs import GraphVS, graphdiffvs, graphvs_policy
 from diffhead.control import pbvs_pose
@@ -65,7 +66,7 @@ INIT_NOTE = (
 
 
 @dataclass(frozen=True)
-class SequenceConfig:
+class SequenceConfig(DictConfig):
     """A sequence-training run (validated; saved next to its results).
 
     frames: labelled frames (env steps x envs) in total; `num_envs` envs are split evenly over
@@ -136,16 +137,6 @@ class SequenceConfig:
         d = dataclasses.asdict(self)
         d["sampling"] = list(self.sampling)
         return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> SequenceConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        if set(d) - names:
-            raise ValueError(f"unknown SequenceConfig keys {sorted(set(d) - names)}")
-        return cls(**d)
-
-    def replace(self, **changes) -> SequenceConfig:
-        return dataclasses.replace(self, **changes)
 
 
 def build_graph_net(cfg: SequenceConfig) -> GraphVS:
