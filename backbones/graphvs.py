@@ -410,6 +410,14 @@ class GraphVS(nn.Module):
         return net
 
 
+GRAPHDIFFVS_SAMPLING = {"steps": 2, "temperature": 0.0}
+"""GraphDiffVS's default sampler: 2 Euler steps from z = 0. With horizon 1 the policy replans
+every control step; fresh noise each step made the shipped first run jitter (smoothness 0.14
+against GraphVS's 0.02, 50 Set-A episodes of validation seed 1) and lose the tag more often
+(SR 82 %), while z = 0 gave 0.012 and 86 %, and 2 steps from z = 0 gave 88 % for half the
+head's time (`DiffusionHead.sample`, `temperature`)."""
+
+
 def graphdiffvs(
     hidden: int = 128, max_clusters: int = 16, objective: str = "flow", **head_kwargs
 ) -> GraphVS:
@@ -418,9 +426,12 @@ def graphdiffvs(
 
     The codec's default magnitude range [1e-4, 5] covers the distance-normalized teacher
     (straight-line PBVS at gain 1: |v| / d <= 4.1 and |w| <= pi over Sets A, B, C).
-    `head_kwargs` go to DiffusionHead (width, depth, steps, ...)."""
+    `head_kwargs` go to DiffusionHead (width, depth, steps, temperature, ...); a flow head
+    defaults to `GRAPHDIFFVS_SAMPLING`."""
     from diffhead.adapters import retrofit
 
+    if objective == "flow":
+        head_kwargs = {**GRAPHDIFFVS_SAMPLING, **head_kwargs}
     return retrofit(GraphVS(hidden, max_clusters), "decoder", objective=objective, **head_kwargs)
 
 

@@ -5,7 +5,7 @@ with the GRU memory carried as in a servo loop (the graph is built once per targ
   encoder   `GraphVSEncoder.encode` (point -> cluster transformer, both images)
   backbone  `GraphVSEncoder.backbone` (PERConv -> graph-conv GRU -> PERConv + attention pool)
   head      GraphVS's decoder (two MLPs) or GraphDiffVS's DiffusionDecoder.sample (flow,
-            its default 4 Euler steps), both to a (1, 6) twist
+            its default 2 Euler steps from z = 0, `GRAPHDIFFVS_SAMPLING`), both to a (1, 6) twist
 Median over `--reps` calls after warm-up, eager PyTorch, untrained weights (latency does not
 depend on them).
 
@@ -57,6 +57,7 @@ def measure(reps: int, seed: int) -> dict:
     out = {"graphvs": measure_net(GraphVS().eval(), x, reps),
            "graphdiffvs": measure_net(diff, x, reps)}
     out["graphdiffvs"]["head_steps"] = diff.decoder.head.config.steps
+    out["graphdiffvs"]["head_temperature"] = diff.decoder.head.config.temperature
     return out
 
 

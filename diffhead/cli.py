@@ -52,9 +52,10 @@ def _cmd_train_sequence(args: argparse.Namespace) -> int:
     changes = {k: v for k, v in {
         "frames": args.frames, "seed": args.seed, "init_weights": args.init_weights,
         "num_envs": args.num_envs, "sampling": (args.set,) if args.set else None,
+        "teacher": args.teacher,
     }.items() if v is not None}  # fmt: skip
     if args.init_weights:
-        changes["init"] = "cns"
+        changes["init"] = args.init
     cfg = SequenceConfig(backbone=args.backbone, **changes)
     _threads(args.threads)
     _saved(args.out, train_sequence(cfg, args.out, progress=not args.quiet))
@@ -138,8 +139,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--backbone", choices=["corners", "graphvs", "graphdiffvs"],
                    help="graphvs / graphdiffvs: the CNS-style sequence trainer (2x2 board)")
     t.add_argument("--init-weights", help="graphvs/graphdiffvs: start the encoder + backbone "
-                   "(and GraphVS's decoder) from the CNS release weights at this path")
+                   "from the CNS release weights at this path")
+    t.add_argument("--init", choices=["cns-encoder", "cns"], default="cns-encoder",
+                   help="with --init-weights: cns-encoder (default) gives both arms a random "
+                   "decoder; cns also keeps CNS's GraphVS decoder")
     t.add_argument("--num-envs", type=int, help="graphvs/graphdiffvs: parallel envs")
+    t.add_argument("--teacher", choices=["pbvs", "hybrid"],
+                   help="graphvs/graphdiffvs: straight-line PBVS (default, CNS's) or the "
+                   "visibility-keeping hybrid expert")
     t.add_argument("--head", choices=["diffusion", "regression"])
     t.add_argument("--objective", choices=["flow", "ddpm"])
     t.add_argument("--with-pose", action="store_true", help="append the true relative pose")

@@ -72,6 +72,11 @@ class HeadConfig(DictConfig):
             dominated by t near 1, where any error in x is amplified by 1 / (1 - t), and it
             learns the servo map far more slowly (README, "Design choices"); the sampler never
             queries t > 1 - 1/steps. None for ddpm and regression.
+        temperature: default scale of the sampler's initial noise, in [0, 1] (1 for
+            regression). 1 samples the learned distribution; 0 starts from z = 0, so the action
+            is a deterministic, smooth function of the condition: the right default for a
+            policy that replans every control step with horizon 1 (GraphDiffVS), where fresh
+            noise each step would show up as jitter.
     """
 
     cond_dim: int
@@ -85,6 +90,7 @@ class HeadConfig(DictConfig):
     num_train_steps: int = 100
     time_dim: int = 64
     prediction: str | None = None
+    temperature: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("cond_dim", "action_dim", "horizon", "width", "num_train_steps", "time_dim"):
@@ -105,9 +111,13 @@ class HeadConfig(DictConfig):
             object.__setattr__(self, "prediction", prediction)
         elif self.prediction is not None:
             raise ValueError(f"prediction applies to flow only, not {self.objective!r}")
+        if not (isinstance(self.temperature, (int, float)) and 0.0 <= self.temperature <= 1.0):
+            raise ValueError(f"temperature must be a number in [0, 1], got {self.temperature!r}")
+        object.__setattr__(self, "temperature", float(self.temperature))
         if self.objective == "regression":
-            if self.sampler is not None or self.steps is not None:
-                raise ValueError("a regression head has no sampler or steps; leave them None")
+            if self.sampler is not None or self.steps is not None or self.temperature != 1.0:
+                raise ValueError("a regression head has no sampler, steps or temperature; "
+                                 "leave them at their defaults")
             return
         sampler = valid[0] if self.sampler is None else self.sampler
         if sampler not in valid:
@@ -233,11 +243,12 @@ class DiffusionHead(ActionHead):
         num_train_steps: int = 100,
         time_dim: int = 64,
         prediction: str | None = None,
+        temperature: float = 1.0,
     ) -> None:
         super().__init__()
         config = HeadConfig(
             cond_dim, action_dim, horizon, objective, width, depth, steps, sampler,
-            num_train_steps, time_dim, prediction,
+            num_train_steps, time_dim, prediction, temperature,
         )  # fmt: skip
         if config.objective == "regression":
             raise ValueError("objective 'regression' is RegressionHead; valid here: flow, ddpm")
@@ -274,12 +285,15 @@ class DiffusionHead(ActionHead):
         generator: torch.Generator | None = None,
         *,
         sampler: str | None = None,
+        temperature: float | None = None,
     ) -> torch.Tensor:
         """Draw one action chunk per condition: cond (B, C) -> (B, H, D) in [-1, 1].
 
         steps: None = the config's steps for the config's sampler (else that sampler's default).
         generator: draws the initial noise (and the DDPM per-step noise); None = global RNG.
         sampler: "euler" (flow); "ddim" | "ddpm" (ddpm); None = the config's.
+        temperature: scale of the initial noise, in [0, 1]; None = the config's (default 1).
+            1 samples the learned distribution; 0 starts every draw from z = 0.
         """
         cfg = self.config
         sampler = cfg.sampler if sampler is None else sampler
@@ -290,10 +304,13 @@ class DiffusionHead(ActionHead):
             steps = cfg.steps if sampler == cfg.sampler else None
             steps = _default_steps(sampler, cfg.num_train_steps) if steps is None else steps
         _check_steps(steps, sampler, cfg.num_train_steps)
+        temperature = cfg.temperature if temperature is None else float(temperature)
+        if not 0.0 <= temperature <= 1.0:
+            raise ValueError(f"temperature must be in [0, 1], got {temperature}")
         cond = self._check_cond(cond)
         B, dtype, device = cond.shape[0], cond.dtype, cond.device
         z = torch.randn(B, cfg.horizon * cfg.action_dim, generator=generator, dtype=dtype,
-                        device=device)  # fmt: skip
+                        device=device).mul_(temperature)  # fmt: skip
         den = self.denoiser
         if self.schedule is None:
             c, w, temb = den.prepare(cond, flow_times(steps).to(device, dtype))
@@ -371,5 +388,5 @@ def build_head(config: HeadConfig) -> ActionHead:
     return DiffusionHead(
         c.cond_dim, c.action_dim, c.horizon, objective=c.objective, width=c.width,
         depth=c.depth, steps=c.steps, sampler=c.sampler, num_train_steps=c.num_train_steps,
-        time_dim=c.time_dim, prediction=c.prediction,
+        time_dim=c.time_dim, prediction=c.prediction, temperature=c.temperature,
     )  # fmt: skip

@@ -108,7 +108,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     regression = CornerServoNet()
-    diffusion = retrofit(copy.deepcopy(regression))  # the one line: same backbone, new decoder
+    # The one line: same backbone, new decoder. Horizon 1 and a new plan every control step, so
+    # sample from z = 0 (temperature 0): fresh noise each step would show up as jitter.
+    diffusion = retrofit(copy.deepcopy(regression), temperature=0.0)
 
     def mse(net, x, y):
         return nn.functional.mse_loss(net(x), y)

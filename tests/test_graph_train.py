@@ -4,6 +4,7 @@ recurrent memory inside ServoPolicy.act, GraphDiffVS learning, resume, and Table
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +15,10 @@ from diffhead.backbones.graphvs import GraphVS, GraphVSDecoder, graphdiffvs, gra
 from diffhead.bench.compare import PAPER_TABLE3, compare, format_table
 from diffhead.control import PBVS, Expert, pbvs_pose
 from diffhead.sim import BOARD_PRESETS, ServoEnv
-from diffhead.train.sequence import SequenceConfig, SequenceRun
+from diffhead.train.sequence import SequenceConfig, SequenceRun, build_graph_net, teacher_twist
 
 BOARD = BOARD_PRESETS["grid2x2"].to_dict()
+CNS_WEIGHTS = Path(__file__).resolve().parents[1].parent / "shared/cns/cns_state_dict.pth"
 
 
 def _tiny(kind: str) -> torch.nn.Module:
@@ -87,10 +89,22 @@ def test_a_few_graphdiffvs_steps_lower_its_loss_on_the_teacher():
     assert fixed_loss() < 0.7 * start
 
 
+def test_graphdiffvs_samples_deterministically_in_two_steps_by_default():
+    net = graphdiffvs(16, width=16, depth=1)
+    cfg = net.decoder.head.config
+    assert (cfg.steps, cfg.temperature) == (2, 0.0)
+    other = graphdiffvs(16, width=16, depth=1, steps=4, temperature=1.0).decoder.head.config
+    assert (other.steps, other.temperature) == (4, 1.0)
+    feature = torch.randn(5, 16)
+    with torch.no_grad():
+        assert torch.equal(net.decoder(feature), net.decoder(feature))
+
+
 def _cfg(**kw) -> SequenceConfig:
-    return SequenceConfig(backbone="graphdiffvs", frames=24, sampling=("A",), num_envs=3,
-                          tbptt=2, hidden=16, width=16, depth=1, warmup=1, eval_every=12,
-                          eval_trials=2, log_every=6, checkpoint_every=6, **kw)  # fmt: skip
+    base = dict(backbone="graphdiffvs", frames=24, sampling=("A",), num_envs=3, tbptt=2,
+                hidden=16, width=16, depth=1, warmup=1, eval_every=12, eval_trials=2,
+                log_every=6, checkpoint_every=6)  # fmt: skip
+    return SequenceConfig(**{**base, **kw})
 
 
 def test_sequence_trainer_resumes_a_killed_run(tmp_path, monkeypatch):
@@ -112,17 +126,58 @@ def test_sequence_trainer_resumes_a_killed_run(tmp_path, monkeypatch):
     assert any(not torch.equal(saved[k], v) for k, v in run.learner.policy.state_dict().items())
     log = json.loads((tmp_path / "log.json").read_text())
     assert [r["frames"] for r in log["rows"]] == [6, 12, 18, 24]
+    assert "val_sr_A" in log["rows"][-1]
     assert "val_sr_A" in log["rows"][-1] and log["rows"][-1]["frames_per_s"] > 0
     assert ServoPolicy.load(tmp_path / "policy").config() == policy.config()
     with pytest.raises(ValueError, match="another config"):
         SequenceRun(_cfg(seed=2), tmp_path, progress=False)
 
 
+def test_a_budget_that_does_not_divide_ends_with_a_validated_row(tmp_path):
+    cfg = _cfg(frames=20)  # 6 frames per update: the last update ends at 18 frames
+    assert cfg.total_updates == 3
+    SequenceRun(cfg, tmp_path, progress=False).train()
+    last = json.loads((tmp_path / "log.json").read_text())["rows"][-1]
+    assert last["frames"] == 18 and "val_sr_A" in last
+
+
+@pytest.mark.skipif(not CNS_WEIGHTS.exists(), reason=f"{CNS_WEIGHTS} absent")
+def test_cns_inits_share_the_encoder_and_differ_only_in_the_decoder():
+    cns = GraphVS.from_cns_state_dict(CNS_WEIGHTS).state_dict()
+
+    def net(backbone: str, init: str) -> dict:
+        cfg = SequenceConfig(backbone=backbone, init=init, init_weights=str(CNS_WEIGHTS))
+        return build_graph_net(cfg).state_dict()
+
+    for backbone in ("graphvs", "graphdiffvs"):
+        for init in ("cns-encoder", "cns"):
+            got = net(backbone, init)
+            assert all(torch.equal(got[k], v) for k, v in cns.items() if k.startswith("encoder."))
+    fresh, kept = net("graphvs", "cns-encoder"), net("graphvs", "cns")
+    decoder = [k for k in cns if k.startswith("decoder.")]
+    assert all(torch.equal(kept[k], cns[k]) for k in decoder)
+    assert not any(torch.equal(fresh[k], cns[k]) for k in decoder)  # a fresh, seeded decoder
+    assert all(torch.equal(fresh[k], v) for k, v in net("graphvs", "cns-encoder").items())
+
+
+def test_teachers_are_the_pbvs_and_hybrid_laws_on_the_true_state():
+    obs = _obs(8)
+    np.testing.assert_array_equal(teacher_twist(obs, "pbvs", 1.0), pbvs_pose(obs.pose, 1.0))
+    np.testing.assert_array_equal(teacher_twist(obs, "hybrid", 1.0), Expert(gain=1.0).act(obs))
+    with pytest.raises(ValueError, match="valid: pbvs, hybrid"):
+        teacher_twist(obs, "ibvs", 1.0)
+    with pytest.raises(ValueError, match="valid: pbvs, hybrid"):
+        SequenceConfig(teacher="ibvs")
+
+
 def test_sequence_config_names_the_valid_choices():
     with pytest.raises(ValueError, match="graphvs, graphdiffvs"):
         SequenceConfig(backbone="corners")
-    with pytest.raises(ValueError, match="init_weights"):
-        SequenceConfig(init="cns")
+    for init in ("cns", "cns-encoder"):
+        with pytest.raises(ValueError, match="init_weights"):
+            SequenceConfig(init=init)
+    with pytest.raises(ValueError, match="scratch, cns-encoder, cns"):
+        SequenceConfig(init="pretrained")
     with pytest.raises(ValueError, match="split evenly"):
         SequenceConfig(num_envs=4, sampling=("A", "B", "C"))
 
@@ -133,6 +188,7 @@ def test_compare_prints_table3_beside_the_paper():
     assert [(r["method"], r["set"]) for r in result["rows"]] == [("graphvs", "A"),
                                                                  ("graphdiffvs", "A")]
     assert result["rows"][0]["paper"] == PAPER_TABLE3["graphvs"]["A"]
+    assert result["rows"][0]["smoothness"] >= 0
     result["rows"][1].update(sr=0.0, te_cm=None, re_deg=None)  # a method with no success
     text = format_table(result)
     lines = text.splitlines()

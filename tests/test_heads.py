@@ -84,6 +84,24 @@ def test_steps_and_sampler_overrides():
         RegressionHead(4, **TINY).sample(cond, steps=3)
 
 
+def test_temperature_zero_is_deterministic_and_saved_in_the_config():
+    torch.manual_seed(0)
+    cond = torch.randn(3, 4)
+    gen = lambda k: torch.Generator().manual_seed(k)  # noqa: E731
+    for objective in ("flow", "ddpm"):
+        head = DiffusionHead(4, objective=objective, temperature=0.0, **TINY)
+        first = head.sample(cond, generator=gen(1))
+        assert torch.equal(first, head.sample(cond, generator=gen(2)))  # noise plays no part
+        noisy = head.sample(cond, generator=gen(1), temperature=1.0)  # a per-call override
+        assert not torch.equal(first, noisy)
+        assert build_head(HeadConfig.from_dict(head.config.to_dict())).config.temperature == 0
+    old = DiffusionHead(4, **TINY).config.to_dict()
+    del old["temperature"]  # a checkpoint written before the field existed
+    assert HeadConfig.from_dict(old).temperature == 1.0
+    with pytest.raises(ValueError, match=r"temperature must be in \[0, 1\]"):
+        DiffusionHead(4, **TINY).sample(cond, temperature=-0.1)
+
+
 def test_defaults_match_the_documented_ones():
     head = DiffusionHead(16, horizon=8)
     assert head.config == HeadConfig(16, 8, 8, "flow", 256, 3, 4, "euler", 100, 64)
@@ -103,8 +121,12 @@ def test_config_validation_names_the_valid_choices():
         HeadConfig(4, width=2.5)
     with pytest.raises(ValueError, match="time_dim must be even"):
         HeadConfig(4, time_dim=7)
-    with pytest.raises(ValueError, match="no sampler or steps"):
+    with pytest.raises(ValueError, match="no sampler, steps or temperature"):
         HeadConfig(4, objective="regression", steps=3)
+    with pytest.raises(ValueError, match="no sampler, steps or temperature"):
+        HeadConfig(4, objective="regression", temperature=0.0)
+    with pytest.raises(ValueError, match=r"temperature must be a number in \[0, 1\]"):
+        HeadConfig(4, temperature=1.5)
     with pytest.raises(ValueError, match="RegressionHead"):
         DiffusionHead(4, objective="regression")
     with pytest.raises(ValueError, match="unknown HeadConfig keys"):

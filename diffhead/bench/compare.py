@@ -26,7 +26,8 @@ def compare(
     progress: bool = True,
 ) -> dict:
     """{"trials", "seed", "rows": [{"method", "set", "sr" (%), "te_cm", "re_deg",
-    "sr_paper_criterion" (%), "feature_losses", "paper": {...} or None}]}."""
+    "sr_paper_criterion" (%), "feature_losses", "smoothness" (mean |a_t - a_t-1| over the last
+    20 steps, `Report.smoothness_mean`), "paper": {...} or None}]}."""
     rows = []
     for s in sets:
         for name, policy in policies.items():
@@ -37,7 +38,7 @@ def compare(
                 "te_cm": None if none else 100 * r.te_mean,
                 "re_deg": None if none else r.re_mean,
                 "sr_paper_criterion": 100 * r.sr_paper, "feature_losses": r.feature_losses,
-                "paper": PAPER_TABLE3.get(name, {}).get(s),
+                "smoothness": r.smoothness_mean, "paper": PAPER_TABLE3.get(name, {}).get(s),
             })  # fmt: skip
     return {"trials": trials, "seed": seed, "criterion": "TE < 1 cm and RE < 1 deg",
             "rows": rows}  # fmt: skip

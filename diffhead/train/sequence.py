@@ -19,13 +19,15 @@ A run folder holds policy.safetensors/.json (the EMA weights as a ServoPolicy), 
 log.csv (loss, frames/s, validation SR per set on `eval_seed`) and resume/ (learner tensors and
 counters: a killed run started again with the same folder and config continues).
 
-Initialization (`init`): "scratch" or "cns". The comparison is fair either way as long as both
-arms use the same: with "cns" both start from the official CNS encoder + backbone (GraphVS
-keeps CNS's decoder too; GraphDiffVS's diffusion head starts from random). The shipped Table III
-pair uses "cns": in a probe (40k frames, 1 thread, validation seed 1, 20 episodes per set)
-GraphVS from CNS reached SR 55 / 50 / 25 % on A / B / C and a window loss of 3.5, from scratch
-0 / 0 / 0 % and 6.2; at the budgets this machine allows, random init leaves both arms far from
-servoing, so the head comparison would measure nothing. See `INIT_NOTE`.
+Initialization (`init`): "scratch", "cns-encoder" or "cns". "cns-encoder" starts both arms
+from the official CNS encoder + backbone with a freshly initialized decoder (GraphVS's two
+MLPs, GraphDiffVS's diffusion head): the shipped Table III pair uses it, so the arms differ
+only in the decoder and its loss. "cns" also keeps CNS's trained GraphVS decoder while GraphDiffVS's
+head starts from random: a head start for one arm, kept for using the CNS net as it was
+released. "scratch" is fair too, but in a probe (40k frames,
+1 thread, validation seed 1, 20 episodes per set) GraphVS from CNS reached SR 55 / 50 / 25 % on
+A / B / C and a window loss of 3.5, from scratch 0 / 0 / 0 % and 6.2: at the budgets this
+machine allows, random init leaves both arms far from servoing.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from tqdm.auto import tqdm
 from diffhead._config import DictConfig
 from diffhead.adapters import ServoPolicy, obs_to_tensors
 from diffhead.backbones.graphvs import GraphVS, graphdiffvs, graphvs_policy
-from diffhead.control import pbvs_pose
+from diffhead.control import HYBRID_IMAGE_WEIGHT, hybrid_points, pbvs_pose
 from diffhead.obs import ServoObs
 from diffhead.sim import BOARD_PRESETS, ServoEnv
 
@@ -52,17 +54,13 @@ from .learn import Learner
 from .runlog import load_resume, publish, save_resume, write_log
 
 SEQUENCE_BACKBONES = ("graphvs", "graphdiffvs")
-INITS = ("scratch", "cns")
+TEACHERS = ("pbvs", "hybrid")
+INITS = ("scratch", "cns-encoder", "cns")
 TEACHER_GAIN = 1.0
 """1/s. CNS's teacher is v = -R^T t, w = -theta u (gain 1), linear part / d; the CNS weights
 output that magnitude. At our dt = 0.05 s it shrinks the error 5% per step: a Set-C start
 (<= ~2.5 m) is under 1 cm in ~110 of the 200 steps, and the normalized magnitudes stay inside
 the codec's default [1e-4, 5] (|v|/d <= 4.1, |w| <= pi on Sets A, B, C)."""
-INIT_NOTE = (
-    "init='cns' starts both arms from the official CNS encoder + backbone (GraphDiffVS's "
-    "diffusion head from random); init='scratch' starts both from random. The CNS weights are "
-    "not shipped; pass their path."
-)
 
 
 @dataclass(frozen=True)
@@ -70,7 +68,9 @@ class SequenceConfig(DictConfig):
     """A sequence-training run (validated; saved next to its results).
 
     frames: labelled frames (env steps x envs) in total; `num_envs` envs are split evenly over
-    the `sampling` sets; one gradient step per `tbptt` control steps. Validation evaluates the
+    the `sampling` sets; one gradient step per `tbptt` control steps. `teacher`: "pbvs" (CNS's
+    straight-line PBVS, `pbvs_pose`) or "hybrid" (the visibility-keeping DiffusionVS expert,
+    `hybrid_points`), both at `gain`, linear part / d (`teacher_twist`). Validation evaluates the
     EMA policy on `eval_trials` episodes of every training set with `eval_seed` (never the
     tables' seed 0). Env seeds derive from `seed` and are offset from 0.
     """
@@ -83,6 +83,7 @@ class SequenceConfig(DictConfig):
     tbptt: int = 8
     expert_fraction: float = 0.1
     gain: float = TEACHER_GAIN
+    teacher: str = "pbvs"
     init: str = "scratch"
     init_weights: str | None = None
     hidden: int = 128
@@ -106,10 +107,13 @@ class SequenceConfig(DictConfig):
         if self.backbone not in SEQUENCE_BACKBONES:
             raise ValueError(f"unknown backbone {self.backbone!r}; valid: "
                              f"{', '.join(SEQUENCE_BACKBONES)}")  # fmt: skip
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"unknown teacher {self.teacher!r}; valid: {', '.join(TEACHERS)}")
         if self.init not in INITS:
             raise ValueError(f"unknown init {self.init!r}; valid: {', '.join(INITS)}")
-        if self.init == "cns" and not self.init_weights:
-            raise ValueError("init='cns' needs init_weights, the path of cns_state_dict.pth")
+        if self.init != "scratch" and not self.init_weights:
+            raise ValueError(f"init={self.init!r} needs init_weights, the path of "
+                             "cns_state_dict.pth")  # fmt: skip
         if not self.sampling or not set(self.sampling) <= {"A", "B", "C"}:
             raise ValueError(f"sampling must name sets among A, B, C, got {self.sampling}")
         for name in ("frames", "num_envs", "tbptt", "hidden", "width", "eval_every",
@@ -139,20 +143,37 @@ class SequenceConfig(DictConfig):
         return d
 
 
+def teacher_twist(obs: ServoObs, teacher: str, gain: float) -> np.ndarray:
+    """The teacher's camera twist (B, 6) (m/s, rad/s) from the true state of `obs`.
+
+    "pbvs": straight-line PBVS on the pose (CNS's teacher). On the grid2x2 board it loses the
+    tag itself (SR 88 / 86 / 77 % on Sets A / B / C, seed 0, gain 1; all failures feature
+    losses), a ceiling for a policy that imitates it. "hybrid": the visibility-keeping expert
+    (100 / 100 / 100 %). Its |v| / d reaches 8.5 at a few Set-C starts (1 % of them above the
+    codec's default m_max = 5, where GraphDiffVS's label is clipped)."""
+    if teacher == "pbvs":
+        return pbvs_pose(obs.pose, gain)
+    if teacher == "hybrid":
+        return hybrid_points(obs.points, obs.points_star, gain, HYBRID_IMAGE_WEIGHT)
+    raise ValueError(f"unknown teacher {teacher!r}; valid: {', '.join(TEACHERS)}")
+
+
 def build_graph_net(cfg: SequenceConfig) -> GraphVS:
     """GraphVS, or GraphDiffVS (`graphdiffvs`), initialized per `cfg.init` (seeded)."""
     torch.manual_seed(cfg.seed)
-    if cfg.init == "cns":
-        if cfg.hidden != 128:
-            raise ValueError(f"the CNS weights have hidden 128, the config asks {cfg.hidden}")
-        net = GraphVS.from_cns_state_dict(cfg.init_weights)
-    else:
-        net = GraphVS(cfg.hidden)
+    fresh = GraphVS(cfg.hidden)  # the random decoder of "scratch" and "cns-encoder"
     if cfg.backbone == "graphdiffvs":
-        base = net
-        net = graphdiffvs(cfg.hidden, width=cfg.width, depth=cfg.depth, steps=cfg.steps)
-        net.encoder.load_state_dict(base.encoder.state_dict())
-    return net
+        steps = {} if cfg.steps is None else {"steps": cfg.steps}
+        fresh = graphdiffvs(cfg.hidden, width=cfg.width, depth=cfg.depth, **steps)
+    if cfg.init == "scratch":
+        return fresh
+    if cfg.hidden != 128:
+        raise ValueError(f"the CNS weights have hidden 128, the config asks {cfg.hidden}")
+    cns = GraphVS.from_cns_state_dict(cfg.init_weights)
+    if cfg.init == "cns" and cfg.backbone == "graphvs":
+        return cns
+    fresh.encoder.load_state_dict(cns.encoder.state_dict())
+    return fresh
 
 
 def build_graph_policy(cfg: SequenceConfig) -> ServoPolicy:
@@ -228,7 +249,7 @@ class SequenceRun:
                 x = obs_to_tensors(obs)
                 feature, state = enc(x, state)
                 scale = enc.twist_scale(x).to(feature)
-                teacher = pbvs_pose(obs.pose, cfg.gain)
+                teacher = teacher_twist(obs, cfg.teacher, cfg.gain)
                 loss = loss + dec.loss(feature, torch.as_tensor(teacher).to(feature) / scale)
                 with torch.no_grad():
                     f = feature.detach()
@@ -247,7 +268,7 @@ class SequenceRun:
             state = state.detach()
             self.frames += cfg.frames_per_update
             bar.update(cfg.frames_per_update)
-            done = self.frames >= cfg.frames
+            done = self.frames >= cfg.frames or self.learner.updates >= cfg.total_updates
             if self.frames >= next_log or done:
                 evaluate_now = self.frames >= next_eval or done
                 row = self._row(losses, successes / max(episodes, 1), evaluate_now)
