@@ -2,7 +2,9 @@
 
 100 frozen episodes per set, seed 0, analytic mode, default dt / gain / max_steps
 (`diffhead.control.defaults`). IBVS and PBVS read the true depth / relative pose from the
-world. Writes benchmarks/results/classical.json and prints a markdown table for the README.
+world. Also the two teachers of the GraphVS sequence trainer on its board (grid2x2) at its
+gain (1/s): straight-line PBVS and the hybrid expert, the ceiling a student that imitates them
+starts from. Writes benchmarks/results/classical.json and prints markdown tables for the README.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ import time
 from pathlib import Path
 
 from diffhead.bench import evaluate
-from diffhead.control import CONTROLLERS, DT, GAIN, MAX_STEPS, make_controller
+from diffhead.control import CONTROLLERS, DT, GAIN, MAX_STEPS, PBVS, Expert, make_controller
+from diffhead.train.sequence import TEACHER_GAIN
 
 SETS = ("A", "B", "C")
 TRIALS, SEED = 100, 0
@@ -42,6 +45,16 @@ def main() -> None:
                 f"| {_cell(m['re_mean'], 1, '.2g')} | {m['feature_losses']} "
                 f"| {_cell(m['steps_to_converge'], 1, '.0f')} |"
             )
+    lines += ["", f"GraphVS teachers, grid2x2 board, gain {TEACHER_GAIN}:", "",
+              "| teacher | A | B | C | feature losses A / B / C |", "|---|---|---|---|---|"]
+    teachers = {"pbvs": PBVS(TEACHER_GAIN), "hybrid": Expert(gain=TEACHER_GAIN)}
+    results["graphvs_teachers"] = {}
+    for name, teacher in teachers.items():
+        runs = {s: evaluate(teacher, s, trials=TRIALS, seed=SEED, board="grid2x2", progress=False)
+                for s in SETS}  # fmt: skip
+        results["graphvs_teachers"][name] = {s: r.summary() for s, r in runs.items()}
+        lines.append(f"| {name} | " + " | ".join(f"{100 * r.sr:.0f} %" for r in runs.values())
+                     + " | " + " / ".join(str(r.feature_losses) for r in runs.values()) + " |")
     table = "\n".join(lines)
     print(table)
     print("\nTE/RE: means over primary successes. Expert: true 3D points; IBVS: true depth; "

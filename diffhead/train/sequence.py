@@ -22,12 +22,12 @@ counters: a killed run started again with the same folder and config continues).
 Initialization (`init`): "scratch", "cns-encoder" or "cns". "cns-encoder" starts both arms
 from the official CNS encoder + backbone with a freshly initialized decoder (GraphVS's two
 MLPs, GraphDiffVS's diffusion head): the shipped Table III pair uses it, so the arms differ
-only in the decoder and its loss. "cns" also keeps CNS's trained GraphVS decoder while GraphDiffVS's
-head starts from random: a head start for one arm, kept for using the CNS net as it was
-released. "scratch" is fair too, but in a probe (40k frames,
-1 thread, validation seed 1, 20 episodes per set) GraphVS from CNS reached SR 55 / 50 / 25 % on
-A / B / C and a window loss of 3.5, from scratch 0 / 0 / 0 % and 6.2: at the budgets this
-machine allows, random init leaves both arms far from servoing.
+only in the decoder and its loss. "cns" also keeps CNS's trained GraphVS decoder while
+GraphDiffVS's head starts from random: a head start for one arm, kept for using the CNS net as
+it was released. "scratch" is fair too, but in a probe (40k frames, 1 thread, validation seed
+1, 20 episodes per set) GraphVS from CNS reached SR 55 / 50 / 25 % on A / B / C and a window
+loss of 3.5, from scratch 0 / 0 / 0 % and 6.2: at the budgets this machine allows, random init
+leaves both arms far from servoing.
 """
 
 from __future__ import annotations
@@ -146,11 +146,12 @@ class SequenceConfig(DictConfig):
 def teacher_twist(obs: ServoObs, teacher: str, gain: float) -> np.ndarray:
     """The teacher's camera twist (B, 6) (m/s, rad/s) from the true state of `obs`.
 
-    "pbvs": straight-line PBVS on the pose (CNS's teacher). On the grid2x2 board it loses the
-    tag itself (SR 88 / 86 / 77 % on Sets A / B / C, seed 0, gain 1; all failures feature
+    "pbvs": straight-line PBVS on the pose (CNS's teacher). On the grid2x2 board at gain 1 it
+    loses the tag itself (SR 88 / 86 / 77 % on Sets A / B / C, seed 0, all failures feature
     losses), a ceiling for a policy that imitates it. "hybrid": the visibility-keeping expert
-    (100 / 100 / 100 %). Its |v| / d reaches 8.5 at a few Set-C starts (1 % of them above the
-    codec's default m_max = 5, where GraphDiffVS's label is clipped)."""
+    (100 / 100 / 99 %; both rows in `benchmarks/classical.py`). Its |v| / d reaches 8.5 at a
+    few Set-C starts (1 % of them above the codec's default m_max = 5, where GraphDiffVS's
+    label is clipped)."""
     if teacher == "pbvs":
         return pbvs_pose(obs.pose, gain)
     if teacher == "hybrid":
