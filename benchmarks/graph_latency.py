@@ -28,8 +28,7 @@ from diffhead.sim import ServoEnv
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks/results/graph_latency.json"
 PAPER_MS = {"encoder": 1.24, "backbone": 1.39, "diffusion": 7.58}
-
-
+WARMUP = 50  # calls before timing each part
 
 
 @torch.no_grad()
@@ -41,12 +40,12 @@ def measure_net(net: torch.nn.Module, x: dict[str, torch.Tensor], reps: int) -> 
     feature, _ = enc.backbone(f, pos, seen, state)
     head = dec.sample if hasattr(dec, "sample") else dec
     parts = {
-        "encoder": median_ms(lambda: enc.encode(x, state), reps, warmup=50),
-        "backbone": median_ms(lambda: enc.backbone(f, pos, seen, state), reps, warmup=50),
-        "head": median_ms(lambda: head(feature), reps, warmup=50),
+        "encoder": median_ms(lambda: enc.encode(x, state), reps, WARMUP),
+        "backbone": median_ms(lambda: enc.backbone(f, pos, seen, state), reps, WARMUP),
+        "head": median_ms(lambda: head(feature), reps, WARMUP),
     }
     parts["total"] = sum(parts.values())
-    parts["full_step"] = median_ms(lambda: net(x, state), reps, warmup=50)
+    parts["full_step"] = median_ms(lambda: net(x, state), reps, WARMUP)
     return {"ms": parts, "params": sum(p.numel() for p in net.parameters())}
 
 

@@ -32,8 +32,6 @@ SAMPLERS = [  # (label, objective, sample kwargs, steps)
 ]
 
 
-
-
 def paired_median_ms(fn, bare, steps: int, reps: int) -> tuple[float, float]:
     """Medians of fn() and of one bare() call, interleaved so both see the same machine load."""
     for _ in range(3):

@@ -111,9 +111,7 @@ class HeadConfig(DictConfig):
             object.__setattr__(self, "prediction", prediction)
         elif self.prediction is not None:
             raise ValueError(f"prediction applies to flow only, not {self.objective!r}")
-        if not (isinstance(self.temperature, (int, float)) and 0.0 <= self.temperature <= 1.0):
-            raise ValueError(f"temperature must be a number in [0, 1], got {self.temperature!r}")
-        object.__setattr__(self, "temperature", float(self.temperature))
+        object.__setattr__(self, "temperature", _check_temperature(self.temperature))
         if self.objective == "regression":
             if self.sampler is not None or self.steps is not None or self.temperature != 1.0:
                 raise ValueError("a regression head has no sampler, steps or temperature; "
@@ -134,6 +132,13 @@ class HeadConfig(DictConfig):
 def _check_int(name: str, value: object, minimum: int) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+
+
+def _check_temperature(value: object) -> float:
+    """The initial-noise scale as a float in [0, 1], or a ValueError naming the value."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
+        raise ValueError(f"temperature must be a number in [0, 1], got {value!r}")
+    return float(value)
 
 
 def _check_steps(steps: object, sampler: str, num_train_steps: int) -> None:
@@ -304,13 +309,13 @@ class DiffusionHead(ActionHead):
             steps = cfg.steps if sampler == cfg.sampler else None
             steps = _default_steps(sampler, cfg.num_train_steps) if steps is None else steps
         _check_steps(steps, sampler, cfg.num_train_steps)
-        temperature = cfg.temperature if temperature is None else float(temperature)
-        if not 0.0 <= temperature <= 1.0:
-            raise ValueError(f"temperature must be in [0, 1], got {temperature}")
+        temperature = cfg.temperature if temperature is None else _check_temperature(temperature)
         cond = self._check_cond(cond)
         B, dtype, device = cond.shape[0], cond.dtype, cond.device
         z = torch.randn(B, cfg.horizon * cfg.action_dim, generator=generator, dtype=dtype,
-                        device=device).mul_(temperature)  # fmt: skip
+                        device=device)  # fmt: skip
+        if temperature != 1.0:  # the default samples with no extra op
+            z.mul_(temperature)
         den = self.denoiser
         if self.schedule is None:
             c, w, temb = den.prepare(cond, flow_times(steps).to(device, dtype))

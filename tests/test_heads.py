@@ -98,7 +98,7 @@ def test_temperature_zero_is_deterministic_and_saved_in_the_config():
     old = DiffusionHead(4, **TINY).config.to_dict()
     del old["temperature"]  # a checkpoint written before the field existed
     assert HeadConfig.from_dict(old).temperature == 1.0
-    with pytest.raises(ValueError, match=r"temperature must be in \[0, 1\]"):
+    with pytest.raises(ValueError, match=r"temperature must be a number in \[0, 1\]"):
         DiffusionHead(4, **TINY).sample(cond, temperature=-0.1)
 
 

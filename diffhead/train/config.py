@@ -96,5 +96,3 @@ class TrainConfig(DictConfig):
         if self.static:
             return max(1, self.epochs * self.frames // self.batch_size)
         return max(1, (self.frames - self.warmup_frames) // self.frames_per_update)
-
-

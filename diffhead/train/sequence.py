@@ -162,7 +162,9 @@ def teacher_twist(obs: ServoObs, teacher: str, gain: float) -> np.ndarray:
 def build_graph_net(cfg: SequenceConfig) -> GraphVS:
     """GraphVS, or GraphDiffVS (`graphdiffvs`), initialized per `cfg.init` (seeded)."""
     torch.manual_seed(cfg.seed)
-    fresh = GraphVS(cfg.hidden)  # the random decoder of "scratch" and "cns-encoder"
+    # Built first for every backbone and init: its draws from the seeded RNG are part of how the
+    # shipped runs' initial weights were made (a GraphDiffVS head is drawn after them).
+    fresh = GraphVS(cfg.hidden)
     if cfg.backbone == "graphdiffvs":
         steps = {} if cfg.steps is None else {"steps": cfg.steps}
         fresh = graphdiffvs(cfg.hidden, width=cfg.width, depth=cfg.depth, **steps)
