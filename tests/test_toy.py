@@ -61,5 +61,5 @@ def test_run_toy_writes_a_histogram_and_returns_counts(tmp_path, capsys):
         assert c["total"] == 2000 and c["train_steps"] >= 1
         assert c["plus"] + c["minus"] + c["gap"] <= 2000
     # (how the modes split after a wall-clock budget depends on the machine's load; the claim
-    # itself is pinned by iteration count in test_heads.py)
+    # itself is pinned by iteration count in test_regression_head_sits_at_the_mean above)
     assert "near +a" in capsys.readouterr().out
