@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import nn
 
+from diffhead._checks import check_tensor
 from diffhead.codec import VelocityCodec
 from diffhead.heads import ActionHead, DiffusionHead, HeadConfig, RegressionHead, build_head
+from diffhead.registry import register_decoder
+
+if TYPE_CHECKING:
+    from diffhead.train import TrainConfig
 
 OUTPUTS = ("chunk", "twist")
 
@@ -47,11 +54,21 @@ class HeadDecoder(nn.Module):
         return self.head.horizon
 
     def sample(self, feature: torch.Tensor, generator: torch.Generator | None = None):
-        """A twist chunk (B, H, 6) in the head's units (m/s, rad/s unless the encoder scales)."""
-        return self.codec.decode(self.head.sample(feature, generator=generator, **self.sampling))
+        """A twist chunk (B, H, 6) in the head's units (m/s, rad/s unless the encoder scales).
+
+        The policy's sampling hook: `feature` (B, F) is trusted (ServoPolicy.act validated the
+        observation it came from, the encoder made it), so no tensor is checked again here;
+        `forward` is the checked entry for a decoder used on its own.
+        """
+        head = self.head
+        plan = head.resolve(**self.sampling)
+        return self.codec.decode_tensor(
+            head.draw(feature.to(head.dtype), *plan, generator=generator)
+        )
 
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
-        chunk = self.sample(feature)
+        """feature (B, F), checked -> twist chunk (B, H, 6), or (B, 6) with output="twist"."""
+        chunk = self.sample(check_tensor("feature", feature, ("B", self.in_features)))
         return chunk[:, 0] if self.output == "twist" else chunk
 
     def loss(self, feature: torch.Tensor, expert_twist: torch.Tensor) -> torch.Tensor:
@@ -59,13 +76,19 @@ class HeadDecoder(nn.Module):
         if expert_twist.dim() == 2 and self.horizon == 1:
             expert_twist = expert_twist.unsqueeze(1)
         if expert_twist.shape[1:] != (self.horizon, 6):
-            raise ValueError(f"expert_twist must be (B, {self.horizon}, 6) twist chunks, got "
-                             f"{tuple(expert_twist.shape)}")
+            raise ValueError(
+                f"expert_twist must be (B, {self.horizon}, 6) twist chunks, got "
+                f"{tuple(expert_twist.shape)}"
+            )
         return self.head.loss(feature, self.codec.encode(expert_twist.to(feature.dtype)))
 
     def config(self) -> dict:
-        return {"type": self.kind, "head": self.head.config.to_dict(),
-                "codec": self.codec.to_dict(), "output": self.output}
+        return {
+            "type": self.kind,
+            "head": self.head.config.to_dict(),
+            "codec": self.codec.to_dict(),
+            "output": self.output,
+        }
 
     @classmethod
     def from_config(cls, cfg: dict) -> HeadDecoder:
@@ -73,6 +96,7 @@ class HeadDecoder(nn.Module):
         return cls(head, VelocityCodec.from_dict(cfg["codec"]), output=cfg.get("output", "chunk"))
 
 
+@register_decoder("diffusion", trainer="online")
 class DiffusionDecoder(HeadDecoder):
     """A HeadDecoder whose head is a DiffusionHead (flow or DDPM)."""
 
@@ -83,7 +107,27 @@ class DiffusionDecoder(HeadDecoder):
             raise TypeError(f"DiffusionDecoder needs a DiffusionHead, got {type(head).__name__}")
         super().__init__(head, codec, **kw)
 
+    @classmethod
+    def for_features(cls, in_features: int, **head_kwargs) -> DiffusionDecoder:
+        """A DiffusionHead(in_features, **head_kwargs) with the default codec."""
+        return cls(DiffusionHead(in_features, **head_kwargs))
 
+    @classmethod
+    def for_training(cls, cfg: TrainConfig, in_features: int) -> DiffusionDecoder:
+        """The online trainer's decoder: the head `cfg` describes (horizon, objective, width,
+        depth, steps, prediction)."""
+        return cls.for_features(
+            in_features,
+            horizon=cfg.horizon,
+            objective=cfg.objective,
+            width=cfg.width,
+            depth=cfg.depth,
+            steps=cfg.steps,
+            prediction=cfg.prediction,
+        )
+
+
+@register_decoder("regression", trainer="online")
 class RegressionDecoder(HeadDecoder):
     """A HeadDecoder whose head is the paper's RegressionHead (same trunk, no time embedding)."""
 
@@ -93,3 +137,13 @@ class RegressionDecoder(HeadDecoder):
         if not isinstance(head, RegressionHead):
             raise TypeError(f"RegressionDecoder needs a RegressionHead, got {type(head).__name__}")
         super().__init__(head, codec, **kw)
+
+    @classmethod
+    def for_features(cls, in_features: int, **head_kwargs) -> RegressionDecoder:
+        """A RegressionHead(in_features, **head_kwargs) with the default codec."""
+        return cls(RegressionHead(in_features, **head_kwargs))
+
+    @classmethod
+    def for_training(cls, cfg: TrainConfig, in_features: int) -> RegressionDecoder:
+        """The online trainer's decoder: the head `cfg` describes (horizon, width, depth)."""
+        return cls.for_features(in_features, horizon=cfg.horizon, width=cfg.width, depth=cfg.depth)

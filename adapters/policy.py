@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from diffhead.obs import ServoObs
+from diffhead.registry import DECODERS, ENCODERS, Decoder, Encoder
 from diffhead.serialization import (
     checkpoint_paths,
     load_checkpoint,
@@ -23,7 +24,7 @@ from diffhead.serialization import (
     save_checkpoint,
 )
 
-from .decoders import DiffusionDecoder, RegressionDecoder
+from .compiled import BACKENDS, CompiledPlan, compile_plan
 
 CHECKPOINT_FORMAT = "diffhead.policy/1"
 
@@ -45,30 +46,55 @@ def shipped_checkpoints() -> list[str]:
     return sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json"))
 
 
-def _build_encoder(cfg: dict) -> nn.Module:
-    kind = cfg.get("type")
-    if kind == "corners":
-        from diffhead.backbones.corners import CornerEncoder
+class ActionQueue:
+    """The receding-horizon queue of a batch of B envs (numpy, shared by the torch and ONNX
+    policies): `twists` (B, n_act, 6) planned twists, `next` (B,) the index of the next one.
 
-        return CornerEncoder(**{k: v for k, v in cfg.items() if k != "type"})
-    if kind == "graphvs":
-        from diffhead.backbones.graphvs import GraphVSEncoder
+    An env is due for a plan when it can act and has used up its queue; an env that cannot act
+    gets a zero twist and is due again as soon as it can.
+    """
 
-        return GraphVSEncoder.from_config(cfg)
-    raise ValueError(f"unknown encoder type {kind!r}; valid: corners, graphvs")
+    def __init__(self, n_act: int) -> None:
+        self.n_act = n_act
+        self.twists: np.ndarray | None = None
+        self.next: np.ndarray | None = None
 
+    def clear(self) -> None:
+        self.twists = self.next = None
 
-def _build_decoder(cfg: dict) -> nn.Module:
-    kind = cfg.get("type")
-    if kind == "diffusion":
-        return DiffusionDecoder.from_config(cfg)
-    if kind == "regression":
-        return RegressionDecoder.from_config(cfg)
-    if kind == "graphvs":
-        from diffhead.backbones.graphvs import GraphVSDecoder
+    def start(self, batch: int) -> bool:
+        """Make room for `batch` envs; True when the queue was (re)allocated (a new batch)."""
+        if self.next is not None and self.next.shape[0] == batch:
+            return False
+        self.twists = np.zeros((batch, self.n_act, 6))
+        self.next = np.full(batch, self.n_act)
+        return True
 
-        return GraphVSDecoder.from_config(cfg)
-    raise ValueError(f"unknown decoder type {kind!r}; valid: diffusion, regression, graphvs")
+    def expire(self, mask: np.ndarray) -> None:
+        """Drop the plans of the envs in `mask` (B,) bool (they replan at their next step)."""
+        if mask.shape != self.next.shape or mask.dtype != bool:
+            raise ValueError(
+                f"mask must be a ({self.next.shape[0]},) bool array, got {mask.shape} {mask.dtype}"
+            )
+        self.next[mask] = self.n_act
+
+    def due(self, ok: np.ndarray) -> np.ndarray:
+        """(B,) bool: the envs that can act (`ok`) and need a new plan."""
+        return ok & (self.next >= self.n_act)
+
+    def fill(self, due: np.ndarray, chunk: np.ndarray) -> None:
+        """Queue the first n_act twists of `chunk` (n_due, >= n_act, 6) for the due envs."""
+        self.twists[due] = chunk[:, : self.n_act]
+        self.next[due] = 0
+
+    def pop(self, ok: np.ndarray) -> np.ndarray:
+        """Twists (B, 6) float64: the next queued one where `ok`, zero elsewhere."""
+        twist = np.zeros((ok.shape[0], 6))
+        rows = np.flatnonzero(ok)
+        twist[rows] = self.twists[rows, self.next[rows]]
+        self.next[rows] += 1
+        self.next[~ok] = self.n_act  # replan once the points are seen again
+        return twist
 
 
 class ServoPolicy(nn.Module):
@@ -83,10 +109,9 @@ class ServoPolicy(nn.Module):
     encoder needs all four corners) gets a zero twist and replans as soon as it sees again.
 
     Args:
-        encoder: the encoder protocol of `diffhead.backbones` (forward(obs, state) ->
-            (feature, state), feature_dim, n_obs, reset_state, twist_scale, can_act).
-        decoder: DiffusionDecoder, RegressionDecoder or any module with forward(feature) ->
-            twist chunk (B, H, 6) (or (B, 6)) and loss(feature, twist (B, H, 6)).
+        encoder: a `diffhead.registry.Encoder` (e.g. a `diffhead.backbones` encoder).
+        decoder: a `diffhead.registry.Decoder` (DiffusionDecoder, RegressionDecoder, ...)
+            reading the encoder's feature width.
         n_act: actions executed per plan, 1 <= n_act <= horizon.
         board: the TagBoard config (dict) the policy was trained on, read by `evaluate`.
         seed: seeds the sampling noise of `act` (reproducible rollouts).
@@ -95,8 +120,8 @@ class ServoPolicy(nn.Module):
 
     def __init__(
         self,
-        encoder: nn.Module,
-        decoder: nn.Module,
+        encoder: Encoder,
+        decoder: Decoder,
         *,
         n_act: int | None = None,
         board: dict | None = None,
@@ -104,23 +129,29 @@ class ServoPolicy(nn.Module):
         meta: dict | None = None,
     ) -> None:
         super().__init__()
+        for part, value, protocol in (("encoder", encoder, Encoder), ("decoder", decoder, Decoder)):
+            if not isinstance(value, nn.Module) or not isinstance(value, protocol):
+                raise TypeError(
+                    f"{part} must be an nn.Module implementing "
+                    f"diffhead.registry.{protocol.__name__}, got "
+                    f"{type(value).__name__}"
+                )
         self.encoder, self.decoder = encoder, decoder
-        in_features = getattr(decoder, "in_features", None)
-        if in_features is not None and in_features != encoder.feature_dim:
+        if decoder.in_features != encoder.feature_dim:
             raise ValueError(
-                f"decoder expects {in_features}-d features but the encoder makes "
+                f"decoder expects {decoder.in_features}-d features but the encoder makes "
                 f"{encoder.feature_dim}"
             )
-        self.horizon = int(getattr(decoder, "horizon", 1))
+        self.horizon = int(decoder.horizon)
         n_act = max(1, self.horizon // 2) if n_act is None else int(n_act)
         if not 1 <= n_act <= self.horizon:
             raise ValueError(f"n_act must be in [1, horizon={self.horizon}], got {n_act}")
         self.n_act, self.board, self.seed = n_act, board, int(seed)
         self.meta = dict(meta or {})
         self.generator = torch.Generator().manual_seed(self.seed)
-        self._queue: np.ndarray | None = None  # (B, n_act, 6) planned twists
-        self._next: np.ndarray | None = None  # (B,) index of the next queued twist
+        self._queue = ActionQueue(n_act)
         self._state = None  # the encoder's recurrent state, None = new targets
+        self.compiled: CompiledPlan | None = None  # set by `compile`
 
     def __repr__(self) -> str:
         head = getattr(self.decoder, "head", None)
@@ -129,8 +160,10 @@ class ServoPolicy(nn.Module):
             c = head.config
             what += f"({c.objective}" + (f", {c.sampler} {c.steps}" if c.steps else "") + ")"
         name = getattr(self, "name", None)
-        return (f"ServoPolicy({name + ': ' if name else ''}{type(self.encoder).__name__}, {what}, "
-                f"horizon={self.horizon}, n_act={self.n_act})")
+        return (
+            f"ServoPolicy({name + ': ' if name else ''}{type(self.encoder).__name__}, {what}, "
+            f"horizon={self.horizon}, n_act={self.n_act})"
+        )
 
     @property
     def n_obs(self) -> int:
@@ -139,42 +172,40 @@ class ServoPolicy(nn.Module):
     # ---- the policy interface -------------------------------------------------------------
     def reset(self, mask: np.ndarray | None = None) -> None:
         """Start new episodes: all (mask None) or those with mask[i] True (B,) bool."""
-        if mask is None or self._next is None:
-            self._queue = self._next = self._state = None
+        if mask is None or self._queue.next is None:
+            self._queue.clear()
+            self._state = None
             if mask is None:
                 self.generator.manual_seed(self.seed)
             return
         mask = np.asarray(mask)
-        if mask.shape != self._next.shape or mask.dtype != bool:
-            raise ValueError(f"mask must be a ({self._next.shape[0]},) bool array, got "
-                             f"{mask.shape} {mask.dtype}")
-        self._next[mask] = self.n_act
+        self._queue.expire(mask)
         if self._state is not None:
             self._state = self.encoder.reset_state(self._state, torch.from_numpy(mask))
 
     def _check(self, obs: ServoObs) -> None:
+        """The one validation of an act() call: everything below trusts its tensors."""
         if not isinstance(obs, ServoObs):
             raise TypeError(f"act() needs a ServoObs, got {type(obs).__name__}")
         obs.validate()
         if obs.n_obs != self.n_obs:
             raise ValueError(f"this policy reads n_obs={self.n_obs} frames, got {obs.n_obs}")
-        n = getattr(self.encoder, "n_points", None)
+        n = self.encoder.n_points
         if n is not None and obs.n_points != n:
             raise ValueError(f"this policy reads {n} points per frame, got {obs.n_points}")
+        if self.compiled is not None:
+            self._check_compiled(obs.batch_size)
 
     @torch.no_grad()
     def act(self, obs: ServoObs) -> np.ndarray:
         """Twists (B, 6) float64 in the camera frame (m/s, rad/s) for a batch of observations."""
         self._check(obs)
-        b = obs.batch_size
-        if self._next is None or self._next.shape[0] != b:
-            self._queue = np.zeros((b, self.n_act, 6))
-            self._next = np.full(b, self.n_act)
+        if self._queue.start(obs.batch_size):
             self._state = None
         x = obs_to_tensors(obs, self._dtype())
         ok = self.encoder.can_act(x["valid"]).numpy()
-        need = ok & (self._next >= self.n_act)
-        stateful = self._state is not None or getattr(self.encoder, "stateful", False)
+        need = self._queue.due(ok)
+        stateful = self._state is not None or self.encoder.stateful
         if stateful:  # a recurrent encoder sees every frame
             feature, self._state = self.encoder(x, self._state)
         if need.any():
@@ -186,26 +217,80 @@ class ServoPolicy(nn.Module):
             else:
                 feat = self.encoder(sub, None)[0]
             chunk = self._sample(feat) * self.encoder.twist_scale(sub)[:, None, :]
-            self._queue[need] = chunk[:, : self.n_act].double().numpy()
-            self._next[need] = 0
-        twist = np.zeros((b, 6))
-        rows = np.flatnonzero(ok)
-        twist[rows] = self._queue[rows, self._next[rows]]
-        self._next[rows] += 1
-        self._next[~ok] = self.n_act  # replan once the points are seen again
-        return twist
+            self._queue.fill(need, chunk[:, : self.n_act].double().numpy())
+        return self._queue.pop(ok)
 
     def _sample(self, feature: torch.Tensor) -> torch.Tensor:
         """Twist chunk (B, H, 6) from the decoder, with the policy's generator when it has one."""
-        if hasattr(self.decoder, "sample"):
-            chunk = self.decoder.sample(feature, generator=self.generator)
-        else:
-            chunk = self.decoder(feature)
-        return chunk if chunk.dim() == 3 else chunk.unsqueeze(1)
+        if self.compiled is not None:
+            return self._sample_compiled(feature)
+        return self.decoder.sample(feature, generator=self.generator)
+
+    # ---- compiled sample-and-decode -------------------------------------------------------
+    def compile(self, batch_size: int = 1, backend: str = "jit") -> ServoPolicy:
+        """Replace the decoder's sample-and-decode by a compiled graph for `batch_size` envs.
+
+        The graph (`adapters.compiled.PlanGraph`) unrolls the sampler for the decoder's current
+        steps and takes the initial noise as an input; act() draws that noise from the policy's
+        generator exactly as the eager path does, so both give the same twists for the same
+        seed (to float rounding). The compiled policy accepts only observations of
+        `batch_size` envs in the dtype it was built in, and refuses to run after
+        `decoder.sampling` changed (ValueError, never a silent fallback). When only some envs
+        need a plan, their rows are padded to `batch_size` and the rest discarded. The weights
+        are frozen into the graph: compile again after training. `compile(None)` goes back to
+        the eager path. backend: "jit" (torch.jit trace, freeze, optimize: a second) or "aoti"
+        (AOTInductor, minutes, falls back to "jit" with a warning when no C++ compiler is
+        found; `policy.compiled.backend` says which ran). Returns self.
+        """
+        if batch_size is None:
+            self.compiled = None
+            return self
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown compile backend {backend!r}; valid: {', '.join(BACKENDS)}")
+        self.compiled = compile_plan(
+            self.decoder.eval(), int(self.encoder.feature_dim), batch_size, self._dtype(), backend
+        )
+        return self
+
+    def _check_compiled(self, batch: int) -> None:
+        c = self.compiled
+        if batch != c.batch_size:
+            raise ValueError(
+                f"this policy was compiled for batch_size={c.batch_size}, got {batch} envs; "
+                f"call policy.compile({batch}) or compile(None)"
+            )
+        if self._dtype() != c.dtype:
+            raise ValueError(
+                f"this policy was compiled for {c.dtype}, its weights are now {self._dtype()}; "
+                "call policy.compile() again"
+            )
+        head = getattr(self.decoder, "head", None)
+        if head is not None and head.resolve(**self.decoder.sampling) != c.plan:
+            raise ValueError(
+                f"decoder.sampling changed since compile() (compiled plan {c.plan}); "
+                "call policy.compile() again"
+            )
+
+    def _sample_compiled(self, feature: torch.Tensor) -> torch.Tensor:
+        c, n = self.compiled, feature.shape[0]
+        noise = torch.randn(n, c.noise_dim, generator=self.generator, dtype=feature.dtype)
+        if n < c.batch_size:  # a subset of the envs replans: pad to the compiled batch
+            pad = c.batch_size - n
+            feature = torch.cat([feature, feature.new_zeros(pad, feature.shape[1])])
+            noise = torch.cat([noise, noise.new_zeros(pad, c.noise_dim)])
+        return c(feature, noise)[:n]
 
     def _dtype(self) -> torch.dtype:
         p = next(iter(self.decoder.parameters()), None)
         return torch.float32 if p is None else p.dtype
+
+    def export_onnx(self, path: str | os.PathLike) -> Path:
+        """Write this policy (corner encoder + unrolled sampler + codec, the noise an input)
+        as one ONNX graph for `OnnxPolicy`; see `diffhead.adapters.deploy`. Needs the
+        `deploy` extra (ImportError naming `pip install 'diffhead[deploy]'` otherwise)."""
+        from .deploy import export_onnx
+
+        return export_onnx(self, path)
 
     # ---- training ---------------------------------------------------------------------------
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -236,9 +321,14 @@ class ServoPolicy(nn.Module):
     def from_config(cls, cfg: dict) -> ServoPolicy:
         if cfg.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"not a policy config ({CHECKPOINT_FORMAT}): {cfg.get('format')!r}")
-        return cls(_build_encoder(cfg["encoder"]), _build_decoder(cfg["decoder"]),
-                   n_act=cfg["n_act"], board=cfg.get("board"), seed=cfg.get("seed", 0),
-                   meta=cfg.get("meta"))  # fmt: skip
+        return cls(
+            ENCODERS.build(cfg["encoder"]),
+            DECODERS.build(cfg["decoder"]),
+            n_act=cfg["n_act"],
+            board=cfg.get("board"),
+            seed=cfg.get("seed", 0),
+            meta=cfg.get("meta"),
+        )
 
     @classmethod
     def load(cls, name_or_path: str | os.PathLike) -> ServoPolicy:

@@ -1,28 +1,13 @@
 """Encoders that turn servo observations into a condition vector (diffhead.backbones).
 
-Exports are loaded on first use, so that `import diffhead.backbones` works without the
-optional dependencies of a particular encoder (GraphVS needs torch_geometric, the `graph`
-extra).
+Each module registers its encoder (and any decoder of its own) in `diffhead.registry` when it
+is imported: a new backbone is its module plus its name on the first import line below.
+GraphVS runs on plain torch; torch_geometric (the `graph` extra) is only the test oracle of
+its layers.
 """
 
-from __future__ import annotations
+from . import corners, graphvs  # noqa: F401  (registers them)
+from .corners import CornerEncoder
+from .graphvs import GraphVS, GraphVSDecoder, GraphVSEncoder, GraphVSState
 
-import importlib
-from typing import Any
-
-_EXPORTS = {
-    "GraphVS": "graphvs",
-    "GraphVSEncoder": "graphvs",
-    "GraphVSDecoder": "graphvs",
-    "GraphVSState": "graphvs",
-    "CornerEncoder": "corners",
-}
-
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    module = importlib.import_module(f".{_EXPORTS[name]}", __name__)
-    return getattr(module, name)
+__all__ = ["CornerEncoder", "GraphVS", "GraphVSDecoder", "GraphVSEncoder", "GraphVSState"]

@@ -2,23 +2,28 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import nn
 
 from diffhead._checks import check_tensor
+from diffhead.registry import register_encoder
+
+if TYPE_CHECKING:
+    from diffhead.train import TrainConfig
 
 ERROR_GAIN = 10.0  # e spans about +-1 but most states are within 0.1 of the goal
 ERROR_EPS = 1e-6  # |e| floor in the log (normalized units; 1e-6 is ~0.6 mpx at f = 600 px)
 LOG_SCALE = 5.0  # log(|e| + eps) lies in [-13.8, 0.4]; / 5 keeps it O(1)
 
 
+@register_encoder("corners", trainer="online")
 class CornerEncoder(nn.Module):
     """cond = [x_c over n_obs frames, x_d, e] (paper eqs. 4-5, section III.D), optionally + pose.
 
-    Encoder protocol (shared with every backbone, read by `diffhead.adapters.ServoPolicy`):
-    `forward(obs, state) -> (feature (B, F), state)`, `feature_dim`, `n_obs`,
-    `reset_state(state, mask)`, `twist_scale(obs) -> (B, 6)` and `can_act(valid) -> (B,)`.
-    It has no parameters and no recurrent state (the state stays None).
+    A `diffhead.registry.Encoder` ("corners"): it has no parameters and no recurrent state
+    (the state stays None).
 
     Args:
         n_points: N, the number of target points (4 corners of one tag).
@@ -39,24 +44,49 @@ class CornerEncoder(nn.Module):
     corners and T = 1 (33 with the error features).
     """
 
-    def __init__(self, n_points: int = 4, n_obs: int = 1, with_error: bool = True,
-                 with_pose: bool = False) -> None:  # fmt: skip
+    stateful = False
+
+    def __init__(
+        self, n_points: int = 4, n_obs: int = 1, with_error: bool = True, with_pose: bool = False
+    ) -> None:
         super().__init__()
         if n_points < 1 or n_obs < 1:
             raise ValueError(f"need n_points >= 1 and n_obs >= 1, got {n_points}, {n_obs}")
         self.n_points, self.n_obs = int(n_points), int(n_obs)
         self.with_error, self.with_pose = bool(with_error), bool(with_pose)
         n = 2 * self.n_points
-        self.feature_dim = (n * (self.n_obs + 1) + (2 * n + 1 if self.with_error else 0)
-                            + (9 if self.with_pose else 0))  # fmt: skip
+        self.feature_dim = (
+            n * (self.n_obs + 1)
+            + (2 * n + 1 if self.with_error else 0)
+            + (9 if self.with_pose else 0)
+        )
 
     def extra_repr(self) -> str:
-        return (f"n_points={self.n_points}, n_obs={self.n_obs}, with_error={self.with_error}, "
-                f"with_pose={self.with_pose}")
+        return (
+            f"n_points={self.n_points}, n_obs={self.n_obs}, with_error={self.with_error}, "
+            f"with_pose={self.with_pose}"
+        )
 
     def config(self) -> dict:
-        return {"type": "corners", "n_points": self.n_points, "n_obs": self.n_obs,
-                "with_error": self.with_error, "with_pose": self.with_pose}
+        return {
+            "type": "corners",
+            "n_points": self.n_points,
+            "n_obs": self.n_obs,
+            "with_error": self.with_error,
+            "with_pose": self.with_pose,
+        }
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> CornerEncoder:
+        """The encoder of a `config()` dict (ServoPolicy checkpoints, type "corners")."""
+        return cls(**{k: v for k, v in cfg.items() if k != "type"})
+
+    @classmethod
+    def for_training(cls, cfg: TrainConfig, n_points: int) -> CornerEncoder:
+        """The online trainer's encoder for a `TrainConfig` (n_obs, with_error, with_pose)."""
+        return cls(
+            n_points=n_points, n_obs=cfg.n_obs, with_error=cfg.with_error, with_pose=cfg.with_pose
+        )
 
     def forward(self, obs: dict[str, torch.Tensor], state: None = None):
         b = obs["current"].shape[0]
@@ -66,8 +96,11 @@ class CornerEncoder(nn.Module):
         if self.with_error:
             e = (cur[:, -1] - des).reshape(b, -1)
             norm = torch.linalg.vector_norm(e, dim=1, keepdim=True)
-            parts += [ERROR_GAIN * e, e / (norm + ERROR_EPS),
-                      torch.log(norm + ERROR_EPS) / LOG_SCALE]  # fmt: skip
+            parts += [
+                ERROR_GAIN * e,
+                e / (norm + ERROR_EPS),
+                torch.log(norm + ERROR_EPS) / LOG_SCALE,
+            ]
         if self.with_pose:
             if obs.get("pose") is None:
                 raise ValueError("CornerEncoder(with_pose=True) needs obs['pose'] (B, 4, 4)")

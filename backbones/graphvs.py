@@ -14,23 +14,24 @@ The graph: nodes are the target points, grouped into clusters once per target (e
 own cluster at `max_clusters` points or fewer, else farthest-point sampling of the desired
 points, see `cluster_points`); the cluster graphs are complete, and clusters without a seen
 point drop out of the current-image edges, as in CNS.
-`GraphVS.from_cns_state_dict(path)` loads the official CNS release weights.
+`GraphVS.from_cns_state_dict(path)` loads the official CNS release weights. GraphDiffVS and
+the GraphVS `ServoPolicy` are glue with the adapters: `diffhead.adapters.graph`.
 """
 
 from __future__ import annotations
 
+import importlib
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .graph_layers import AttentionPool, ClusterEncoder, GraphConvGRUCell, PERConv, mlp
+from diffhead.registry import register_decoder, register_encoder
 
-if TYPE_CHECKING:
-    from diffhead.adapters import ServoPolicy
+from .graph_layers import AttentionPool, ClusterEncoder, GraphConvGRUCell, PERConv, mlp
 
 _POS_CHANNELS = 2  # cluster positions are the desired normalized (x, y) of the centre points
 
@@ -98,8 +99,9 @@ def cluster_points(desired: Tensor, max_clusters: int = 16) -> tuple[Tensor, Ten
 
 def _check_type(cfg: dict, who: str) -> None:
     if cfg.get("type") != "graphvs":
-        raise ValueError(f"{who}.from_config needs a config of type 'graphvs', got "
-                         f"{cfg.get('type')!r}")
+        raise ValueError(
+            f"{who}.from_config needs a config of type 'graphvs', got {cfg.get('type')!r}"
+        )
 
 
 def _as_tensor(obs: dict[str, Tensor], key: str, shape: tuple[int, ...]) -> Tensor:
@@ -111,6 +113,7 @@ def _as_tensor(obs: dict[str, Tensor], key: str, shape: tuple[int, ...]) -> Tens
     return value
 
 
+@register_encoder("graphvs", trainer="sequence", backbones=("graphvs", "graphdiffvs"))
 class GraphVSEncoder(nn.Module):
     """Servo observation -> pooled scene feature, with the GRU memory in the state.
 
@@ -128,6 +131,7 @@ class GraphVSEncoder(nn.Module):
     """
 
     n_obs = 1
+    n_points = None  # any number of target points
     stateful = True  # ServoPolicy runs it on every frame to carry the GRU memory
 
     def __init__(self, hidden: int = 128, max_clusters: int = 16) -> None:
@@ -271,6 +275,7 @@ def elu_plus_one_inverse(m: Tensor, eps: float = 1e-5) -> Tensor:
     return torch.where(m < 1, torch.log(m.clamp_min(0) + eps), m - 1)
 
 
+@register_decoder("graphvs")
 class GraphVSDecoder(nn.Module):
     """Pooled feature -> twist in the distance-normalized space (linear part divided by d).
 
@@ -281,6 +286,8 @@ class GraphVSDecoder(nn.Module):
         mean(1 - cos(dir, target)) + norm_weight * MSE(l, T^-1(|target|)).
     DESIGN and the DiffusionVS paper give norm_weight = 0.1; CNS's released training code uses 1.
     """
+
+    horizon = 1  # one twist per call: the policy replans every control step
 
     def __init__(self, hidden: int = 128, norm_weight: float = 0.1) -> None:
         super().__init__()
@@ -301,6 +308,11 @@ class GraphVSDecoder(nn.Module):
         _check_type(cfg, "GraphVSDecoder")
         return cls(hidden=int(cfg["hidden"]), norm_weight=float(cfg["norm_weight"]))
 
+    @classmethod
+    def for_features(cls, in_features: int) -> GraphVSDecoder:
+        """A fresh decoder on `in_features`-wide pooled features (its MLPs that wide)."""
+        return cls(hidden=in_features)
+
     def raw(self, feature: Tensor) -> tuple[Tensor, Tensor]:
         """(dir (B, 6), norm logit l (B, 1)) before the transform."""
         return self.direction(feature), self.norm_logit(feature)
@@ -308,6 +320,10 @@ class GraphVSDecoder(nn.Module):
     def forward(self, feature: Tensor) -> Tensor:
         d, logit = self.raw(feature)
         return d / (d.norm(dim=-1, keepdim=True) + 1e-7) * elu_plus_one(logit)
+
+    def sample(self, feature: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """The policy's hook: the (deterministic) twist as a chunk (B, 1, 6); `generator` unused."""
+        return self(feature).unsqueeze(1)
 
     def loss(self, feature: Tensor, target: Tensor) -> Tensor:
         if target.ndim == 3 and target.shape[1] == 1:
@@ -410,43 +426,17 @@ class GraphVS(nn.Module):
         return net
 
 
-GRAPHDIFFVS_SAMPLING = {"steps": 2, "temperature": 0.0}
-"""GraphDiffVS's default sampler: 2 Euler steps from z = 0. With horizon 1 the policy replans
-every control step; fresh noise each step made the shipped first run jitter (smoothness 0.14
-against GraphVS's 0.02, 50 Set-A episodes of validation seed 1) and lose the tag more often
-(SR 82 %), while z = 0 gave 0.012 and 86 %, and 2 steps from z = 0 gave 88 % for half the
-head's time (`DiffusionHead.sample`, `temperature`)."""
+_MOVED = ("GRAPHDIFFVS_SAMPLING", "graphdiffvs", "graphvs_policy")
 
 
-def graphdiffvs(
-    hidden: int = 128, max_clusters: int = 16, objective: str = "flow", **head_kwargs
-) -> GraphVS:
-    """GraphDiffVS: a GraphVS whose decoder is replaced, in one `retrofit` call, by a
-    DiffusionDecoder (output "twist", default VelocityCodec) on the pooled (B, hidden) feature.
-
-    The codec's default magnitude range [1e-4, 5] covers the distance-normalized teacher
-    (straight-line PBVS at gain 1: |v| / d <= 4.1 and |w| <= pi over Sets A, B, C).
-    `head_kwargs` go to DiffusionHead (width, depth, steps, temperature, ...); a flow head
-    defaults to `GRAPHDIFFVS_SAMPLING`."""
-    from diffhead.adapters import retrofit
-
-    if objective == "flow":
-        head_kwargs = {**GRAPHDIFFVS_SAMPLING, **head_kwargs}
-    return retrofit(GraphVS(hidden, max_clusters), "decoder", objective=objective, **head_kwargs)
-
-
-def graphvs_policy(
-    net: nn.Module, *, board: dict | None = None, seed: int = 0, meta: dict | None = None
-) -> ServoPolicy:
-    """GraphVS or GraphDiffVS (`net.encoder` a GraphVSEncoder, `net.decoder` any decoder) as a
-    ServoPolicy: horizon 1 (n_act = 1), the GRU memory carried by the policy between steps.
-
-    board: the TagBoard config dict the net servos on (e.g. `BOARD_PRESETS["grid2x2"]
-    .to_dict()`), read by `evaluate`. The policy shares the net's modules (no copy)."""
-    from diffhead.adapters import ServoPolicy
-
-    encoder = getattr(net, "encoder", None)
-    if not isinstance(encoder, GraphVSEncoder):
-        raise TypeError(f"graphvs_policy needs net.encoder to be a GraphVSEncoder, got "
-                        f"{type(encoder).__name__}")
-    return ServoPolicy(encoder, net.decoder, n_act=1, board=board, seed=seed, meta=meta)
+def __getattr__(name: str) -> object:
+    """Deprecated aliases (removed in 0.3) of the glue moved to `diffhead.adapters.graph`,
+    resolved on first use so that this module imports no adapter."""
+    if name not in _MOVED:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    warnings.warn(
+        f"diffhead.backbones.graphvs.{name} moved to diffhead.adapters.graph.{name}",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return getattr(importlib.import_module("diffhead.adapters.graph"), name)

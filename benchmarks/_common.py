@@ -16,10 +16,17 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def write_result(name: str, payload: dict) -> Path:
     """Write benchmarks/results/<name>.json with the machine and versions alongside."""
     RESULTS.mkdir(exist_ok=True)
-    payload = {"benchmark": name, "when": time.strftime("%Y-%m-%d %H:%M:%S"),
-               "machine": {"python": platform.python_version(), "torch": torch.__version__,
-                           "cpu": platform.processor() or platform.machine(),
-                           "threads": torch.get_num_threads()}, **payload}  # fmt: skip
+    payload = {
+        "benchmark": name,
+        "when": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "cpu": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(),
+        },
+        **payload,
+    }
     path = RESULTS / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2) + "\n")
     print(f"wrote {path}")

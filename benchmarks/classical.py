@@ -28,9 +28,11 @@ def _cell(x: float | None, scale: float, fmt: str) -> str:
 
 def main() -> None:
     results, lines = {}, []
-    lines.append("| controller | set | SR (1 cm, 1°) | SR paper (5 cm, 3°) "
-                 "| SR strict (1 mm, 0.5°) | TE (mm) | RE (°) | feature losses "
-                 "| steps to converge |")
+    lines.append(
+        "| controller | set | SR (1 cm, 1°) | SR paper (5 cm, 3°) "
+        "| SR strict (1 mm, 0.5°) | TE (mm) | RE (°) | feature losses "
+        "| steps to converge |"
+    )
     lines.append("|---|---|---|---|---|---|---|---|---|")
     t0 = time.perf_counter()
     for name in CONTROLLERS:
@@ -45,25 +47,42 @@ def main() -> None:
                 f"| {_cell(m['re_mean'], 1, '.2g')} | {m['feature_losses']} "
                 f"| {_cell(m['steps_to_converge'], 1, '.0f')} |"
             )
-    lines += ["", f"GraphVS teachers, grid2x2 board, gain {TEACHER_GAIN}:", "",
-              "| teacher | A | B | C | feature losses A / B / C |", "|---|---|---|---|---|"]
+    lines += [
+        "",
+        f"GraphVS teachers, grid2x2 board, gain {TEACHER_GAIN}:",
+        "",
+        "| teacher | A | B | C | feature losses A / B / C |",
+        "|---|---|---|---|---|",
+    ]
     teachers = {"pbvs": PBVS(TEACHER_GAIN), "hybrid": Expert(gain=TEACHER_GAIN)}
     results["graphvs_teachers"] = {}
     for name, teacher in teachers.items():
-        runs = {s: evaluate(teacher, s, trials=TRIALS, seed=SEED, board="grid2x2", progress=False)
-                for s in SETS}  # fmt: skip
+        runs = {
+            s: evaluate(teacher, s, trials=TRIALS, seed=SEED, board="grid2x2", progress=False)
+            for s in SETS
+        }
         results["graphvs_teachers"][name] = {s: r.summary() for s, r in runs.items()}
-        lines.append(f"| {name} | " + " | ".join(f"{100 * r.sr:.0f} %" for r in runs.values())
-                     + " | " + " / ".join(str(r.feature_losses) for r in runs.values()) + " |")
+        lines.append(
+            f"| {name} | "
+            + " | ".join(f"{100 * r.sr:.0f} %" for r in runs.values())
+            + " | "
+            + " / ".join(str(r.feature_losses) for r in runs.values())
+            + " |"
+        )
     table = "\n".join(lines)
     print(table)
-    print("\nTE/RE: means over primary successes. Expert: true 3D points; IBVS: true depth; "
-          f"PBVS: true pose. {TRIALS} episodes per set, seed {SEED}, dt {DT} s, gain {GAIN}, "
-          f"max {MAX_STEPS} steps. Wall time {time.perf_counter() - t0:.1f} s.")
+    print(
+        "\nTE/RE: means over primary successes. Expert: true 3D points; IBVS: true depth; "
+        f"PBVS: true pose. {TRIALS} episodes per set, seed {SEED}, dt {DT} s, gain {GAIN}, "
+        f"max {MAX_STEPS} steps. Wall time {time.perf_counter() - t0:.1f} s."
+    )
     path = Path(__file__).parent / "results" / "classical.json"
     path.parent.mkdir(exist_ok=True)
-    path.write_text(json.dumps({"trials": TRIALS, "seed": SEED, "results": results,
-                                "markdown": table}, indent=1))
+    path.write_text(
+        json.dumps(
+            {"trials": TRIALS, "seed": SEED, "results": results, "markdown": table}, indent=1
+        )
+    )
     print(f"wrote {path}")
 
 

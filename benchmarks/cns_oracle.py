@@ -270,7 +270,9 @@ def _board_result(net, board, start, goal, steps: int) -> dict:
         "cold": summarize(traj[:1]),
         "cold_by_start_rotation_error": bins,
         "closed_loop": {
-            "episodes": len(start), "steps": steps, **summarize(traj),
+            "episodes": len(start),
+            "steps": steps,
+            **summarize(traj),
             **error_reduction(start, end, goal),
         },
     }
@@ -282,8 +284,11 @@ def run_set_a(net: GraphVS, states: int, steps: int, seed: int):
     sampler = SAMPLING_SETS["A"]
     start = sampler.sample(states, rng, board, camera)
     goal = sampler.sample(states, rng, board, camera)
-    return {"board": board.to_dict(), "camera": camera.to_dict(),
-            **_board_result(net, board, start, goal, steps)}
+    return {
+        "board": board.to_dict(),
+        "camera": camera.to_dict(),
+        **_board_result(net, board, start, goal, steps),
+    }
 
 
 def run_board_cns_poses(net: GraphVS, states: int, steps: int, seed: int):
@@ -321,8 +326,10 @@ def main() -> None:
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     for dom in ("cns", "cns_missing", "set_a", "board_cns_poses"):
         c, cl = result[dom]["cold"], result[dom]["closed_loop"]
-        print(f"{dom:12s} cold cos {c['cos_mean']:.3f} (median {c['cos_median']:.3f}, "
-              f"n={c['n']})  closed-loop cos {cl['cos_mean']:.3f} (n={cl['n']})")
+        print(
+            f"{dom:12s} cold cos {c['cos_mean']:.3f} (median {c['cos_median']:.3f}, "
+            f"n={c['n']})  closed-loop cos {cl['cos_mean']:.3f} (n={cl['n']})"
+        )
     print(f"wrote {args.out}")
 
 

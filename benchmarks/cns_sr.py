@@ -18,7 +18,8 @@ from pathlib import Path
 
 import torch
 
-from diffhead.backbones.graphvs import GraphVS, graphvs_policy
+from diffhead.adapters import graphvs_policy
+from diffhead.backbones.graphvs import GraphVS
 from diffhead.bench import evaluate
 from diffhead.sim import BOARD_PRESETS
 
@@ -43,16 +44,21 @@ def main() -> None:
     for s in args.sets:
         report = evaluate(policy, s, trials=args.trials, seed=args.seed, progress=False)
         per_set[s] = report.summary()
-        print(f"Set {s}: SR {100 * report.sr:.0f}% (TE < 1 cm, RE < 1 deg), paper criterion "
-              f"{100 * report.sr_paper:.0f}%, feature losses {report.feature_losses}, "
-              f"median final TE {100 * sorted(report.te)[len(report.te) // 2]:.1f} cm")
+        print(
+            f"Set {s}: SR {100 * report.sr:.0f}% (TE < 1 cm, RE < 1 deg), paper criterion "
+            f"{100 * report.sr_paper:.0f}%, feature losses {report.feature_losses}, "
+            f"median final TE {100 * sorted(report.te)[len(report.te) // 2]:.1f} cm"
+        )
     result = json.loads(args.out.read_text()) if args.out.is_file() else {}
     result["sr_our_world"] = {
         "policy": "GraphVS.from_cns_state_dict as a ServoPolicy (horizon 1, memory carried)",
-        "board": BOARD_PRESETS["grid2x2"].to_dict(), "trials": args.trials, "seed": args.seed,
+        "board": BOARD_PRESETS["grid2x2"].to_dict(),
+        "trials": args.trials,
+        "seed": args.seed,
         "criterion": "primary TE < 1 cm and RE < 1 deg (sr); sr_paper 5 cm / 3 deg",
-        "sets": per_set, "seconds": round(time.perf_counter() - t0, 1),
-    }  # fmt: skip
+        "sets": per_set,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out} (key sr_our_world)")
 

@@ -46,12 +46,17 @@ def measure(num_envs: int, seconds: float = SECONDS, sampling: str = "A") -> dic
 def main() -> None:
     rows = [measure(n) for n in SIZES]
     for r in rows:
-        print(f"{r['num_envs']:5d} envs: {r['env_steps_per_s']:12,.0f} env-steps/s "
-              f"({r['ms_per_iteration']:.2f} ms per batched step)")
+        print(
+            f"{r['num_envs']:5d} envs: {r['env_steps_per_s']:12,.0f} env-steps/s "
+            f"({r['ms_per_iteration']:.2f} ms per batched step)"
+        )
     out = {
         "what": "ServoEnv analytic mode, Set A, default Expert acting, done envs reset by mask",
-        "machine": {"cpu": platform.processor() or platform.machine(),
-                    "python": platform.python_version(), "numpy": np.__version__},
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+        },
         "target_env_steps_per_s_at_4096": 100_000,
         "results": rows,
     }

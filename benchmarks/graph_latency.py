@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 from _common import median_ms
 
-from diffhead.adapters import obs_to_tensors
-from diffhead.backbones.graphvs import GraphVS, graphdiffvs
+from diffhead.adapters import graphdiffvs, obs_to_tensors
+from diffhead.backbones.graphvs import GraphVS
 from diffhead.sim import ServoEnv
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks/results/graph_latency.json"
@@ -53,8 +53,10 @@ def measure(reps: int, seed: int) -> dict:
     torch.manual_seed(seed)
     x = obs_to_tensors(ServoEnv(1, "A", board="grid2x2", seed=seed).reset())
     diff = graphdiffvs().eval()
-    out = {"graphvs": measure_net(GraphVS().eval(), x, reps),
-           "graphdiffvs": measure_net(diff, x, reps)}
+    out = {
+        "graphvs": measure_net(GraphVS().eval(), x, reps),
+        "graphdiffvs": measure_net(diff, x, reps),
+    }
     out["graphdiffvs"]["head_steps"] = diff.decoder.head.config.steps
     out["graphdiffvs"]["head_temperature"] = diff.decoder.head.config.temperature
     return out
@@ -68,11 +70,16 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     result = {
-        "batch": 1, "threads": 1, "board": "grid2x2 (16 corners)", "reps": args.reps,
-        "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
-        "paper_table4_ms": PAPER_MS, "target_total_ms_graphdiffvs": 3.0,
+        "batch": 1,
+        "threads": 1,
+        "board": "grid2x2 (16 corners)",
+        "reps": args.reps,
+        "torch": torch.__version__,
+        "machine": platform.processor() or platform.machine(),
+        "paper_table4_ms": PAPER_MS,
+        "target_total_ms_graphdiffvs": 3.0,
         **measure(args.reps, args.seed),
-    }  # fmt: skip
+    }
     result["graphdiffvs_within_target"] = result["graphdiffvs"]["ms"]["total"] <= 3.0
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -75,20 +75,31 @@ def main() -> None:
             reps = max(10, int((3000 if batch == 1 else 100) * scale / steps))
             ms, bare_ms = paired_median_ms(
                 lambda head=head, cond=cond, kwargs=kwargs: head.sample(cond, **kwargs),
-                bare, steps, reps,
-            )  # fmt: skip
-            rows.append({
-                "sampler": label, "batch": batch, "steps": steps, "sample_ms": round(ms, 4),
-                "bare_denoiser_ms": round(bare_ms, 4),
-                "overhead": round(ms / (steps * bare_ms), 3),
-            })  # fmt: skip
-            print(f"batch {batch:>3} {label:<9} {ms:8.3f} ms  bare {bare_ms:.3f} ms  "
-                  f"overhead {ms / (steps * bare_ms):.2f}")  # fmt: skip
+                bare,
+                steps,
+                reps,
+            )
+            rows.append(
+                {
+                    "sampler": label,
+                    "batch": batch,
+                    "steps": steps,
+                    "sample_ms": round(ms, 4),
+                    "bare_denoiser_ms": round(bare_ms, 4),
+                    "overhead": round(ms / (steps * bare_ms), 3),
+                }
+            )
+            print(
+                f"batch {batch:>3} {label:<9} {ms:8.3f} ms  bare {bare_ms:.3f} ms  "
+                f"overhead {ms / (steps * bare_ms):.2f}"
+            )
     train = {}
     g = torch.Generator().manual_seed(0)
     cond, action = torch.randn(256, COND, generator=g), torch.rand(256, HORIZON, ACTION) * 2 - 1
-    train_heads = {**heads, "regression": RegressionHead(COND, ACTION, HORIZON, width=WIDTH,
-                                                         depth=DEPTH)}  # fmt: skip
+    train_heads = {
+        **heads,
+        "regression": RegressionHead(COND, ACTION, HORIZON, width=WIDTH, depth=DEPTH),
+    }
     for name, head in train_heads.items():
         head.train()
         opt = torch.optim.AdamW(head.parameters(), lr=1e-4)
@@ -102,10 +113,19 @@ def main() -> None:
         print(f"train step batch 256 {name:<10} {train[name]:8.3f} ms")
     result = {
         "description": __doc__.splitlines()[0],
-        "config": {"cond_dim": COND, "width": WIDTH, "depth": DEPTH, "horizon": HORIZON,
-                   "action_dim": ACTION, "threads": 1},  # fmt: skip
-        "machine": {"python": platform.python_version(), "torch": torch.__version__,
-                    "processor": platform.processor() or platform.machine()},  # fmt: skip
+        "config": {
+            "cond_dim": COND,
+            "width": WIDTH,
+            "depth": DEPTH,
+            "horizon": HORIZON,
+            "action_dim": ACTION,
+            "threads": 1,
+        },
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "processor": platform.processor() or platform.machine(),
+        },
         "sample": rows,
         "train_step_ms_batch256_adamw": train,
         "quick": args.quick,

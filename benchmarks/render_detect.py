@@ -26,8 +26,9 @@ from diffhead.sim.render import PyBulletScene
 CAMERAS = {"640x480": Camera(), "320x240": Camera(320, 240, 300.0, 300.0, 159.5, 119.5)}
 
 
-def run_case(camera: Camera, board_name: str, supersample: int, set_name: str, poses: int,
-             seed: int) -> dict:
+def run_case(
+    camera: Camera, board_name: str, supersample: int, set_name: str, poses: int, seed: int
+) -> dict:
     board = BOARD_PRESETS[board_name]
     T_wc = SAMPLING_SETS[set_name].sample(poses, np.random.default_rng(seed), board, camera)
     detector = TagDetector(board)
@@ -47,8 +48,11 @@ def run_case(camera: Camera, board_name: str, supersample: int, set_name: str, p
     err = np.concatenate(errors)
     err = err[np.isfinite(err)]
     return {
-        "camera": f"{camera.width}x{camera.height}", "board": board_name,
-        "supersample": supersample, "set": set_name, "poses": poses,
+        "camera": f"{camera.width}x{camera.height}",
+        "board": board_name,
+        "supersample": supersample,
+        "set": set_name,
+        "poses": poses,
         "render_ms_median": float(np.median(render_ms)),
         "detect_ms_median": float(np.median(detect_ms)),
         "detection_rate": float(np.mean(found)),
@@ -62,27 +66,38 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path,
-                        default=Path(__file__).parent / "results" / "render_detect.json")
+    parser.add_argument(
+        "--out", type=Path, default=Path(__file__).parent / "results" / "render_detect.json"
+    )
     args = parser.parse_args()
     rows = []
     for camera in CAMERAS.values():
         for board_name in BOARD_PRESETS:
             for supersample in (1, 2):
                 for set_name in SAMPLING_SETS:
-                    row = run_case(camera, board_name, supersample, set_name, args.poses,
-                                   args.seed)
+                    row = run_case(camera, board_name, supersample, set_name, args.poses, args.seed)
                     rows.append(row)
-                    print(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
-                                   for k, v in row.items()), flush=True)
+                    print(
+                        " ".join(
+                            f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                            for k, v in row.items()
+                        ),
+                        flush=True,
+                    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        "renderer": "PyBullet ER_TINY_RENDERER (DIRECT), shadow off, no segmentation mask",
-        "detector": "OpenCV aruco ArucoDetector, DICT_APRILTAG_36h11, CORNER_REFINE_SUBPIX",
-        "timing": "median ms per frame, one process, warm scene",
-        "rows": rows,
-    }, indent=2) + "\n")
+    args.out.write_text(
+        json.dumps(
+            {
+                "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+                "renderer": "PyBullet ER_TINY_RENDERER (DIRECT), shadow off, no segmentation mask",
+                "detector": "OpenCV aruco ArucoDetector, DICT_APRILTAG_36h11, CORNER_REFINE_SUBPIX",
+                "timing": "median ms per frame, one process, warm scene",
+                "rows": rows,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"wrote {args.out}")
 
 

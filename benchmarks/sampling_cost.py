@@ -1,7 +1,9 @@
 """Sampling cost vs quality: SR on 100 frozen Set-A episodes and act() latency at batch 1,
-one thread, for flow with 1, 2, 4, 10 Euler steps (`diffusionvs`) and DDIM 10 / DDPM 100
-(`diffusionvs-ddpm`). Latency is reported both for an act() call that samples a new chunk
-and as the mean per control step (a chunk serves n_act steps).
+one thread, for flow with 1, 2, 4, 10 Euler steps (the shipped `diffusionvs`, which replans
+every step, on `detector` observations; the 0.1 `diffusionvs-exact`, 4 actions per plan, on
+exact corners) and DDIM 10 / DDPM 100 (`diffusionvs-ddpm`, exact corners). Latency is
+reported both for an act() call that samples a new chunk and as the mean per control step (a
+chunk serves n_act steps).
 
     python benchmarks/sampling_cost.py     # -> benchmarks/results/sampling_cost.json
 """
@@ -19,10 +21,14 @@ from diffhead.adapters import ServoPolicy
 from diffhead.bench import evaluate
 from diffhead.sim import ServoEnv
 
-SETTINGS = [("diffusionvs", {"steps": s}) for s in (1, 2, 4, 10)] + [
-    ("diffusionvs-ddpm", {"sampler": "ddim", "steps": 10}),
-    ("diffusionvs-ddpm", {"sampler": "ddpm"}),
-]
+SETTINGS = (
+    [("diffusionvs", "detector", {"steps": s}) for s in (1, 2, 4, 10)]
+    + [("diffusionvs-exact", "exact", {"steps": s}) for s in (1, 2, 4, 10)]
+    + [
+        ("diffusionvs-ddpm", "exact", {"sampler": "ddim", "steps": 10}),
+        ("diffusionvs-ddpm", "exact", {"sampler": "ddpm"}),
+    ]
+)
 
 
 def latency(policy: ServoPolicy, calls: int = 400) -> tuple[float, float]:
@@ -39,7 +45,7 @@ def latency(policy: ServoPolicy, calls: int = 400) -> tuple[float, float]:
         if i % policy.n_act == 0:
             sampling.append(dt)
     warm = len(sampling) // 10
-    return 1e3 * float(np.median(sampling[warm:])), 1e3 * float(np.mean(every[calls // 10:]))
+    return 1e3 * float(np.median(sampling[warm:])), 1e3 * float(np.mean(every[calls // 10 :]))
 
 
 def main() -> None:
@@ -48,21 +54,35 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     results, rows = [], []
-    for name, sampling in SETTINGS:
+    for name, observation, sampling in SETTINGS:
         policy = ServoPolicy.load(name)
         policy.decoder.sampling = dict(sampling)
-        r = evaluate(policy, "A", trials=args.trials, seed=0, progress=False).summary()
+        r = evaluate(
+            policy, "A", trials=args.trials, seed=0, observation=observation, progress=False
+        ).summary()
         sample_ms, step_ms = latency(policy)
-        label = f"{name} {sampling}"
-        results.append({"checkpoint": name, "sampling": sampling, "n_act": policy.n_act,
-                        "sampling_act_ms": sample_ms, "mean_step_ms": step_ms, **r})
+        label = f"{name} {observation} {sampling}"
+        results.append(
+            {
+                "checkpoint": name,
+                "observation": observation,
+                "sampling": sampling,
+                "n_act": policy.n_act,
+                "sampling_act_ms": sample_ms,
+                "mean_step_ms": step_ms,
+                **r,
+            }
+        )
         rows.append([label, f"{100 * r['sr']:.0f}", f"{sample_ms:.3f}", f"{step_ms:.3f}"])
         print(label, results[-1])
-    table = markdown_table(["setting", "SR % (1cm/1deg)", "sampling act() ms",
-                            "mean ms per step"], rows)  # fmt: skip
+    table = markdown_table(
+        ["setting", "SR % (1cm/1deg)", "sampling act() ms", "mean ms per step"], rows
+    )
     print(table)
-    write_result("sampling_cost", {"set": "A", "seed": 0, "trials": args.trials,
-                                   "results": results, "markdown": table})  # fmt: skip
+    write_result(
+        "sampling_cost",
+        {"set": "A", "seed": 0, "trials": args.trials, "results": results, "markdown": table},
+    )
 
 
 if __name__ == "__main__":

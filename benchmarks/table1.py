@@ -15,7 +15,17 @@ from diffhead.adapters import ServoPolicy
 from diffhead.bench import evaluate
 from diffhead.demo import PAPER_TABLE_I
 
-NAMES = ("diffusionvs", "diffusionvs-ddpm", "regression", "diffusionvs-pose", "regression-pose")
+NAMES = (
+    "diffusionvs",
+    "regression",
+    "diffusionvs-pose",
+    "regression-pose",
+    "diffusionvs-exact",
+    "regression-exact",
+    "diffusionvs-pose-exact",
+    "regression-pose-exact",
+    "diffusionvs-ddpm",
+)
 
 
 def main() -> None:
@@ -29,20 +39,49 @@ def main() -> None:
         report = evaluate(ServoPolicy.load(name), "A", trials=args.trials, seed=0)
         s = results[name] = report.summary()
         p = PAPER_TABLE_I.get(name.replace("-ddpm", ""), {})
-        rows.append([name, f"{100 * s['sr']:.0f}", f"{100 * s['sr_paper']:.0f}",
-                     f"{100 * (s['te_mean'] or float('nan')):.3f}",
-                     f"{s['re_mean'] or float('nan'):.3f}", s["feature_losses"],
-                     f"{s['smoothness']:.4f}", p.get("sr", "-"), p.get("te_cm", "-"),
-                     p.get("re_deg", "-")])  # fmt: skip
+        rows.append(
+            [
+                name,
+                f"{100 * s['sr']:.0f}",
+                f"{100 * s['sr_paper']:.0f}",
+                f"{100 * (s['te_mean'] or float('nan')):.3f}",
+                f"{s['re_mean'] or float('nan'):.3f}",
+                s["feature_losses"],
+                f"{s['smoothness']:.4f}",
+                p.get("sr", "-"),
+                p.get("te_cm", "-"),
+                p.get("re_deg", "-"),
+            ]
+        )
         print(name, s)
-    table = markdown_table(["policy", "SR % (1cm/1deg)", "SR % (5cm/3deg)", "TE cm", "RE deg",
-                            "feature losses", "smoothness", "paper SR %", "paper TE cm",
-                            "paper RE deg"], rows)  # fmt: skip
+    table = markdown_table(
+        [
+            "policy",
+            "SR % (1cm/1deg)",
+            "SR % (5cm/3deg)",
+            "TE cm",
+            "RE deg",
+            "feature losses",
+            "smoothness",
+            "paper SR %",
+            "paper TE cm",
+            "paper RE deg",
+        ],
+        rows,
+    )
     print(table)
-    write_result("table1", {"set": "A", "trials": args.trials, "seed": 0,
-                            "note": "TE/RE are means over primary-criterion successes; "
-                                    "smoothness = mean |a_t - a_(t-1)| over the final 20 steps",
-                            "results": results, "markdown": table})  # fmt: skip
+    write_result(
+        "table1",
+        {
+            "set": "A",
+            "trials": args.trials,
+            "seed": 0,
+            "note": "TE/RE are means over primary-criterion successes; "
+            "smoothness = mean |a_t - a_(t-1)| over the final 20 steps",
+            "results": results,
+            "markdown": table,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -21,8 +21,12 @@ from diffhead.bench import evaluate
 from diffhead.train import TrainConfig, train
 from diffhead.train.presets import preset
 
-PAPER = {"online": (77, 0.37, 0.54), "static-500": (30, 2.29, 1.70),
-         "static-1000": (53, 3.01, 0.89), "static-2000": (4, 4.62, 0.39)}  # fmt: skip
+PAPER = {
+    "online": (77, 0.37, 0.54),
+    "static-500": (30, 2.29, 1.70),
+    "static-1000": (53, 3.01, 0.89),
+    "static-2000": (4, 4.62, 0.39),
+}
 
 
 def main() -> None:
@@ -34,8 +38,7 @@ def main() -> None:
     ap.add_argument("--out", default="runs/table5")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    base: TrainConfig = preset("diffusionvs").replace(frames=args.frames,
-                                                      eval_every=args.frames)  # fmt: skip
+    base: TrainConfig = preset("diffusionvs").replace(frames=args.frames, eval_every=args.frames)
     arms = {"online": base}
     arms.update({f"static-{e}": base.replace(static=True, epochs=e) for e in args.epochs})
     results, rows = {}, []
@@ -45,17 +48,44 @@ def main() -> None:
         policy = train(cfg, f"{args.out}/{name}", progress=True)
         r = evaluate(policy, "A", trials=args.trials, seed=0, progress=False).summary()
         results[name] = {"config": cfg.to_dict(), "updates": cfg.total_updates, **r}
-        rows.append([name, args.frames, cfg.total_updates, f"{100 * r['sr']:.0f}",
-                     f"{100 * r['sr_paper']:.0f}",
-                     f"{100 * (r['te_mean'] or float('nan')):.3f}",
-                     f"{r['re_mean'] or float('nan'):.3f}", r["feature_losses"]])  # fmt: skip
+        rows.append(
+            [
+                name,
+                args.frames,
+                cfg.total_updates,
+                f"{100 * r['sr']:.0f}",
+                f"{100 * r['sr_paper']:.0f}",
+                f"{100 * (r['te_mean'] or float('nan')):.3f}",
+                f"{r['re_mean'] or float('nan'):.3f}",
+                r["feature_losses"],
+            ]
+        )
         print(name, results[name])
-    table = markdown_table(["arm", "frames", "updates", "SR % (1cm/1deg)", "SR % (5cm/3deg)",
-                            "TE cm", "RE deg", "feature losses"], rows)  # fmt: skip
+    table = markdown_table(
+        [
+            "arm",
+            "frames",
+            "updates",
+            "SR % (1cm/1deg)",
+            "SR % (5cm/3deg)",
+            "TE cm",
+            "RE deg",
+            "feature losses",
+        ],
+        rows,
+    )
     print(table)
-    write_result("table5", {"set": "A", "seed": 0, "frames": args.frames,
-                            "paper (SR %, TE cm, RE deg; 2.4M frames, 5cm/3deg)": PAPER,
-                            "results": results, "markdown": table})  # fmt: skip
+    write_result(
+        "table5",
+        {
+            "set": "A",
+            "seed": 0,
+            "frames": args.frames,
+            "paper (SR %, TE cm, RE deg; 2.4M frames, 5cm/3deg)": PAPER,
+            "results": results,
+            "markdown": table,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+import types
+import typing
 from typing import TypeVar
 
 C = TypeVar("C", bound="DictConfig")
@@ -25,9 +28,53 @@ class DictConfig:
         names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown {cls.__name__} keys {sorted(unknown)}; valid: "
-                             f"{', '.join(sorted(names))}")  # fmt: skip
+            raise ValueError(
+                f"unknown {cls.__name__} keys {sorted(unknown)}; valid: {', '.join(sorted(names))}"
+            )
         return cls(**d)
 
     def replace(self: C, **changes) -> C:
         return dataclasses.replace(self, **changes)  # type: ignore[type-var]
+
+
+def check_fields(config: object) -> None:
+    """Check every field of a config dataclass against its annotation; raise ValueError naming
+    the field, the expected kind and the value.
+
+    int: an int, not a bool and not a float (5000.0 or 1e9 from JSON is refused: sizes and
+    counts are never fractional). float: an int or float, finite (NaN and inf are refused).
+    bool, str, tuple[str, ...]: exactly that. `X | None` also accepts None. Fields of other
+    types are left to the dataclass's own checks.
+    """
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):  # type: ignore[arg-type]
+        value, hint = getattr(config, f.name), hints[f.name]
+        args = typing.get_args(hint)
+        if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+            if value is None and type(None) in args:
+                continue
+            rest = [a for a in args if a is not type(None)]
+            if len(rest) != 1:
+                continue
+            hint = rest[0]
+        what = _KINDS.get(hint)
+        if hint == tuple[str, ...]:
+            what = "a tuple of str"
+            ok = isinstance(value, tuple) and all(isinstance(v, str) for v in value)
+        elif what is None:
+            continue
+        elif hint is float:
+            ok = (
+                isinstance(value, (int, float))
+                and not isinstance(value, bool)
+                and math.isfinite(value)
+            )
+        elif hint is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, hint)
+        if not ok:
+            raise ValueError(f"{type(config).__name__}.{f.name} must be {what}, got {value!r}")
+
+
+_KINDS = {int: "an int", float: "a finite number", bool: "a bool", str: "a str"}

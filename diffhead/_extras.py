@@ -11,6 +11,8 @@ _EXTRA_OF = {
     "cv2": "sim",
     "matplotlib": "sim",
     "torch_geometric": "graph",
+    "onnx": "deploy",
+    "onnxruntime": "deploy",
 }
 
 

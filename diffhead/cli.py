@@ -1,4 +1,5 @@
-"""The `diffhead` command line: train, eval, demo, toy (see `diffhead <verb> --help`)."""
+"""The `diffhead` command line: train, eval, compare, calibrate-detector, demo, toy (see
+`diffhead <verb> --help`)."""
 
 from __future__ import annotations
 
@@ -15,23 +16,48 @@ def _threads(n: int | None) -> None:
         torch.set_num_threads(n)
 
 
+def _thread_count(text: str) -> int:
+    """argparse type of --threads: an int >= 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be an int >= 1, got {text!r}")
+    return n
+
+
 def _saved(out: str, policy) -> None:
-    print(f"saved {Path(out) / 'policy'}.safetensors/.json; "
-          f"last log row: {json.dumps(policy.meta.get('final', {}))}")  # fmt: skip
+    print(
+        f"saved {Path(out) / 'policy'}.safetensors/.json; "
+        f"last log row: {json.dumps(policy.meta.get('final', {}))}"
+    )
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    if args.backbone in ("graphvs", "graphdiffvs"):
+    from diffhead.adapters import ENCODERS
+
+    if args.backbone in ENCODERS.backbones("sequence"):
         return _cmd_train_sequence(args)
     from diffhead.train import TrainConfig, train
     from diffhead.train.presets import preset
 
     cfg = preset(args.preset) if args.preset else TrainConfig()
-    changes = {k: v for k, v in {
-        "backbone": args.backbone, "head": args.head, "objective": args.objective,
-        "frames": args.frames, "epochs": args.epochs, "seed": args.seed,
-        "sampling": args.set,
-    }.items() if v is not None}  # fmt: skip
+    changes = {
+        k: v
+        for k, v in {
+            "backbone": args.backbone,
+            "head": args.head,
+            "objective": args.objective,
+            "frames": args.frames,
+            "epochs": args.epochs,
+            "seed": args.seed,
+            "sampling": args.set,
+            "observation": args.observation,
+            "n_obs": args.n_obs,
+        }.items()
+        if v is not None
+    }
     if args.with_pose:
         changes["with_pose"] = True
     if args.no_error_features:
@@ -40,6 +66,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         changes["prediction"] = args.prediction
     if args.static:
         changes["static"] = True
+    if args.checkpoint_every is not None:
+        changes["checkpoint_every"] = args.checkpoint_every
     cfg = cfg.replace(**changes)
     _threads(args.threads)
     _saved(args.out, train(cfg, args.out, progress=not args.quiet))
@@ -49,13 +77,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_train_sequence(args: argparse.Namespace) -> int:
     from diffhead.train.sequence import SequenceConfig, train_sequence
 
-    changes = {k: v for k, v in {
-        "frames": args.frames, "seed": args.seed, "init_weights": args.init_weights,
-        "num_envs": args.num_envs, "sampling": (args.set,) if args.set else None,
-        "teacher": args.teacher,
-    }.items() if v is not None}  # fmt: skip
+    changes = {
+        k: v
+        for k, v in {
+            "frames": args.frames,
+            "seed": args.seed,
+            "init_weights": args.init_weights,
+            "num_envs": args.num_envs,
+            "sampling": (args.set,) if args.set else None,
+            "teacher": args.teacher,
+        }.items()
+        if v is not None
+    }
     if args.init_weights:
         changes["init"] = args.init
+    if args.checkpoint_every is not None:
+        changes["checkpoint_every"] = args.checkpoint_every
     cfg = SequenceConfig(backbone=args.backbone, **changes)
     _threads(args.threads)
     _saved(args.out, train_sequence(cfg, args.out, progress=not args.quiet))
@@ -68,10 +105,13 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     _threads(args.threads)
     sources = args.checkpoints or ["graphvs", "graphdiffvs"]
-    policies = {name: ServoPolicy.load(src)
-                for name, src in zip(["graphvs", "graphdiffvs"], sources, strict=True)}
-    result = compare(policies, args.sets, trials=args.trials, seed=args.seed,
-                     progress=not args.quiet)  # fmt: skip
+    policies = {
+        name: ServoPolicy.load(src)
+        for name, src in zip(["graphvs", "graphdiffvs"], sources, strict=True)
+    }
+    result = compare(
+        policies, args.sets, trials=args.trials, seed=args.seed, progress=not args.quiet
+    )
     result["checkpoints"] = [str(s) for s in sources]
     print(format_table(result))
     out = Path(args.out)
@@ -85,7 +125,7 @@ def _load_policy(args: argparse.Namespace):
     if args.controller:
         from diffhead.control import make_controller
 
-        return make_controller(args.controller)
+        return make_controller(args.controller, board=args.board)
     from diffhead.adapters import ServoPolicy
 
     return ServoPolicy.load(args.checkpoint)
@@ -97,16 +137,65 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     _threads(args.threads)
     policy = _load_policy(args)
     name = args.controller or Path(str(args.checkpoint)).name
-    report = evaluate(policy, args.set, trials=args.trials, seed=args.seed, render=args.render,
-                      pixel_noise=args.pixel_noise)  # fmt: skip
+    observation = args.observation
+    if args.render or args.pixel_noise:
+        if observation != "exact":
+            raise ValueError(
+                "--render / --pixel-noise are deprecated spellings of --observation; give one"
+            )
+        observation = "rendered" if args.render else f"gaussian:{args.pixel_noise:g}"
+    report = evaluate(
+        policy,
+        args.set,
+        trials=args.trials,
+        seed=args.seed,
+        observation=observation,
+        board=args.board,
+    )
     print(report)
-    out = Path(args.out) if args.out else Path("benchmarks/results") / (
-        f"eval-{name}-{args.set}{'-render' if args.render else ''}.json")
+    tag = observation.replace(":", "-").replace("/", "_")
+    out = Path(args.out) if args.out else Path("eval_out") / f"eval-{name}-{args.set}-{tag}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
     report.save(out)
     print(f"wrote {out}")
     if args.plot:
         report.plot(args.plot)
         print(f"wrote {args.plot}")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from diffhead.sim.calibrate import fit_detector_model, measure_detector
+    from diffhead.sim.observation import DetectorParams
+
+    command = "diffhead calibrate-detector " + " ".join(
+        f"--{k.replace('_', '-')} {v}"
+        for k, v in (
+            ("poses_per_set", args.poses_per_set),
+            ("refine", args.refine),
+            ("supersample", args.supersample),
+            ("seed", args.seed),
+        )
+    )
+    m = measure_detector(
+        args.poses_per_set,
+        refine=args.refine,
+        supersample=args.supersample,
+        seed=args.seed,
+        progress=not args.quiet,
+    )
+    model = fit_detector_model(
+        m,
+        refine=args.refine,
+        supersample=args.supersample,
+        calibration={"command": command, "seed": args.seed, "poses_per_set": args.poses_per_set},
+    )
+    DetectorParams(model)  # refuse to write a model that would not load
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(model, indent=1) + "\n")
+    print(json.dumps({k: v for k, v in model.items() if k != "calibration"}, indent=1))
+    print(f"wrote {out}")
     return 0
 
 
@@ -126,40 +215,99 @@ def _cmd_toy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _observation(spec: str) -> str:
+    """argparse type: an observation model name, validated by the library."""
+    from diffhead.sim.observation import check_observation
+
+    try:
+        return check_observation(spec)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from diffhead.adapters import DECODERS, ENCODERS
     from diffhead.control import CONTROLLERS
+    from diffhead.sim import BOARD_PRESETS
+    from diffhead.sim.detect import DEFAULT_REFINE, REFINE_METHODS
 
     p = argparse.ArgumentParser(prog="diffhead", description=__doc__)
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument(
+        "--threads",
+        type=_thread_count,
+        default=None,
+        help="torch threads (default: torch's); also accepted after the verb",
+    )
     sub = p.add_subparsers(dest="verb", required=True)
 
     t = sub.add_parser("train", help="train a servo policy (online by default)")
-    t.add_argument("--preset", help="a shipped checkpoint's preset: diffusionvs, "
-                   "diffusionvs-ddpm, regression, diffusionvs-pose, regression-pose")
-    t.add_argument("--backbone", choices=["corners", "graphvs", "graphdiffvs"],
-                   help="graphvs / graphdiffvs: the CNS-style sequence trainer (2x2 board)")
-    t.add_argument("--init-weights", help="graphvs/graphdiffvs: start the encoder + backbone "
-                   "from the CNS release weights at this path")
-    t.add_argument("--init", choices=["cns-encoder", "cns"], default="cns-encoder",
-                   help="with --init-weights: cns-encoder (default) gives both arms a random "
-                   "decoder; cns also keeps CNS's GraphVS decoder")
+    t.add_argument(
+        "--preset",
+        help="a shipped checkpoint's preset: diffusionvs, "
+        "diffusionvs-ddpm, regression, diffusionvs-pose, regression-pose",
+    )
+    sequence = ENCODERS.backbones("sequence")
+    t.add_argument(
+        "--backbone",
+        choices=ENCODERS.backbones("online") + sequence,
+        help=f"{' / '.join(sequence)}: the CNS-style sequence trainer (2x2 board)",
+    )
+    t.add_argument(
+        "--init-weights",
+        help="graphvs/graphdiffvs: start the encoder + backbone "
+        "from the CNS release weights at this path",
+    )
+    t.add_argument(
+        "--init",
+        choices=["cns-encoder", "cns"],
+        default="cns-encoder",
+        help="with --init-weights: cns-encoder (default) gives both arms a random "
+        "decoder; cns also keeps CNS's GraphVS decoder",
+    )
     t.add_argument("--num-envs", type=int, help="graphvs/graphdiffvs: parallel envs")
-    t.add_argument("--teacher", choices=["pbvs", "hybrid"],
-                   help="graphvs/graphdiffvs: straight-line PBVS (default, CNS's) or the "
-                   "visibility-keeping hybrid expert")
-    t.add_argument("--head", choices=["diffusion", "regression"])
-    t.add_argument("--objective", choices=["flow", "ddpm"])
+    t.add_argument(
+        "--teacher",
+        choices=["pbvs", "hybrid"],
+        help="graphvs/graphdiffvs: straight-line PBVS (default, CNS's) or the "
+        "visibility-keeping hybrid expert",
+    )
+    t.add_argument("--head", choices=DECODERS.names("online"))
+    t.add_argument("--objective", choices=["flow", "ddpm", "shortcut"])
     t.add_argument("--with-pose", action="store_true", help="append the true relative pose")
     t.add_argument("--static", action="store_true", help="static dataset baseline (Table V)")
-    t.add_argument("--no-error-features", action="store_true",
-                   help="condition on the paper's eq. 5 [x_c, x_d] only")
-    t.add_argument("--prediction", choices=["data", "velocity"],
-                   help="flow head output (default data; velocity = Algorithm 1 unweighted)")
+    t.add_argument(
+        "--no-error-features",
+        action="store_true",
+        help="condition on the paper's eq. 5 [x_c, x_d] only",
+    )
+    t.add_argument(
+        "--prediction",
+        choices=["data", "velocity"],
+        help="flow head output (default data; velocity = Algorithm 1 unweighted)",
+    )
     t.add_argument("--epochs", type=int, help="static: passes over the dataset")
     t.add_argument("--frames", type=int, help="frame budget (labelled frames collected)")
-    t.add_argument("--set", choices=["A", "B", "C"], help="sampling set to train on")
+    t.add_argument(
+        "--set",
+        choices=["A", "B", "C", "AB", "ABC"],
+        help="sampling set to train on (several letters: mixed per env)",
+    )
+    t.add_argument(
+        "--observation",
+        type=_observation,
+        help="what the student sees: exact, "
+        "gaussian:<px>, detector[:<path>], rendered[:<refine>] (labels always come "
+        "from the true state)",
+    )
+    t.add_argument("--n-obs", type=int, help="frames of corner history the policy reads")
     t.add_argument("--seed", type=int)
     t.add_argument("--out", required=True, help="run folder (resumes what is there)")
+    t.add_argument(
+        "--checkpoint-every",
+        type=int,
+        help="frames between resume checkpoints "
+        "(default: the config's; a killed run loses at most this much)",
+    )
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(fn=_cmd_train)
 
@@ -170,22 +318,62 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--set", default="A", choices=["A", "B", "C"])
     e.add_argument("--trials", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--render", action="store_true", help="PyBullet images + tag detection")
-    e.add_argument("--pixel-noise", type=float, default=0.0, help="corner noise std (px)")
-    e.add_argument("--out", help="report JSON (default benchmarks/results/eval-*.json)")
+    e.add_argument(
+        "--observation",
+        type=_observation,
+        default="exact",
+        help="exact (default), gaussian:<px>, detector[:<path>], "
+        "rendered[:<refine>[:<supersample>]]",
+    )
+    e.add_argument(
+        "--board",
+        choices=sorted(BOARD_PRESETS),
+        help="board (default: the checkpoint's, or one 0.2 m tag)",
+    )
+    e.add_argument("--render", action="store_true", help="deprecated: --observation rendered")
+    e.add_argument(
+        "--pixel-noise", type=float, default=0.0, help="deprecated: --observation gaussian:<px>"
+    )
+    e.add_argument("--out", help="report JSON (default eval_out/eval-<name>-<set>-<obs>.json)")
     e.add_argument("--plot", help="also write the report's PNG here")
     e.set_defaults(fn=_cmd_eval)
 
     c = sub.add_parser("compare", help="Table III: GraphVS vs GraphDiffVS on Sets A, B, C")
-    c.add_argument("--backbone", choices=["graphvs"], default="graphvs")
+    c.add_argument("--backbone", choices=ENCODERS.names("sequence"), default="graphvs")
     c.add_argument("--sets", nargs="+", default=["A", "B", "C"], choices=["A", "B", "C"])
     c.add_argument("--trials", type=int, default=100)
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--checkpoints", nargs=2, metavar=("GRAPHVS", "GRAPHDIFFVS"),
-                   help="checkpoint paths (default: the shipped graphvs, graphdiffvs)")
-    c.add_argument("--out", default="benchmarks/results/table3.json")
+    c.add_argument(
+        "--checkpoints",
+        nargs=2,
+        metavar=("GRAPHVS", "GRAPHDIFFVS"),
+        help="checkpoint paths (default: the shipped graphvs, graphdiffvs)",
+    )
+    c.add_argument(
+        "--out",
+        default="compare_out/table3.json",
+        help="result JSON (default compare_out/table3.json)",
+    )
     c.add_argument("--quiet", action="store_true", help="no progress bars")
     c.set_defaults(fn=_cmd_compare)
+
+    k = sub.add_parser(
+        "calibrate-detector",
+        help="fit the `detector` observation model to "
+        "PyBullet renders + OpenCV detections (Sets A-C, both boards)",
+    )
+    k.add_argument("--out", default="detector_model.json", help="model JSON to write")
+    k.add_argument("--poses-per-set", type=int, default=150)
+    k.add_argument("--refine", choices=REFINE_METHODS, default=DEFAULT_REFINE)
+    k.add_argument("--supersample", type=int, default=1)
+    k.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="calibration seed (validation uses another; see benchmarks/detector_model.py)",
+    )
+    k.add_argument("--quiet", action="store_true", help="no progress bar")
+    k.set_defaults(fn=_cmd_calibrate)
 
     d = sub.add_parser("demo", help="the main job: shipped checkpoints on Set A, rendered runs")
     d.add_argument("--out", default="demo_out")
@@ -196,12 +384,26 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--seconds", type=float, default=20.0)
     y.add_argument("--seed", type=int, default=0)
     y.set_defaults(fn=_cmd_toy)
+    for verb in sub.choices.values():  # --threads before or after the verb
+        verb.add_argument(
+            "--threads",
+            type=_thread_count,
+            default=argparse.SUPPRESS,
+            help="torch threads (default: torch's)",
+        )
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return int(args.fn(args))
+    """Run one verb; a library error (ValueError; an OSError such as a missing checkpoint or
+    a run folder locked by another process; FloatingPointError, a diverged run) prints
+    `diffhead: error: ...` and exits 2, as argparse does for a bad argument."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.fn(args))
+    except (ValueError, OSError, FloatingPointError) as err:
+        parser.exit(2, f"{parser.prog}: error: {err}\n")
 
 
 if __name__ == "__main__":

@@ -74,6 +74,7 @@ class VelocityCodec:
         # l bounds in float64: l = m + log(-expm1(-m)).
         self.l_min = tuple(m + math.log(-math.expm1(-m)) for m in self.m_min)
         self.l_max = tuple(m + math.log(-math.expm1(-m)) for m in self.m_max)
+        self._bound_cache: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
 
     def __repr__(self) -> str:
         return f"VelocityCodec(m_min={self.m_min}, m_max={self.m_max})"
@@ -93,10 +94,17 @@ class VelocityCodec:
         return cls(**d)
 
     def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        def t(v: tuple[float, float]) -> torch.Tensor:
-            return torch.tensor(v, dtype=like.dtype, device=like.device)
+        """(m_min, m_max, l_min, l_max, l_max - l_min), each (2,) in like's dtype and device,
+        built once per (dtype, device): at batch 1 building them costs more than decoding."""
+        key = (like.dtype, like.device)
+        if key not in self._bound_cache:
 
-        return t(self.m_min), t(self.m_max), t(self.l_min), t(self.l_max)
+            def t(v: tuple[float, float]) -> torch.Tensor:
+                return torch.tensor(v, dtype=like.dtype, device=like.device)
+
+            m_min, m_max, l_min, l_max = t(self.m_min), t(self.m_max), t(self.l_min), t(self.l_max)
+            self._bound_cache[key] = (m_min, m_max, l_min, l_max, l_max - l_min)
+        return self._bound_cache[key]
 
     def encode(self, twist: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """twist (..., 6) = (v, w) -> action (..., 8) = [v/|v|, w/|w|, n(l_v), n(l_w)]."""
@@ -104,7 +112,7 @@ class VelocityCodec:
         vw = xi.unflatten(-1, (2, 3))  # (..., 2, 3): the v and w parts
         norm = torch.linalg.vector_norm(vw, dim=-1)  # (..., 2)
         direction = vw / torch.where(norm > 0, norm, torch.ones_like(norm)).unsqueeze(-1)
-        m_min, m_max, l_min, l_max = self._bounds(xi)
+        m_min, m_max, l_min, l_max, _ = self._bounds(xi)
         m = torch.minimum(torch.maximum(norm, m_min), m_max)
         code = 2.0 * (softplus_inv(m) - l_min) / (l_max - l_min) - 1.0
         code = torch.where(norm <= m_min, -1.0, torch.where(norm >= m_max, 1.0, code))
@@ -114,17 +122,29 @@ class VelocityCodec:
     def decode(self, action: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """action (..., 8) -> twist (..., 6); codes clamped to [-1, 1], directions renormalized."""
         a, to_numpy = _as_tensor("action", action, self.action_dim)
+        twist = self.decode_tensor(a)
+        return twist.numpy() if to_numpy else twist
+
+    def decode_tensor(self, a: torch.Tensor) -> torch.Tensor:
+        """`decode` of a floating tensor (..., 8) without input checks: for callers that
+        validated it (ServoPolicy.act) and for the traced and exported paths.
+
+        All of the batch in one fixed sequence of elementwise ops (no Python branches on data):
+            unit = d / |d| where |d| >= 1e-12 else 0            (d: the two direction parts)
+            m    = clamp(softplus((c + 1) / 2 (l_max - l_min) + l_min), m_min, m_max)
+            m    = 0 where c <= -1, m_max where c >= 1           (c: the codes clamped to [-1, 1])
+            twist = unit * m
+        """
         direction = a[..., :6].unflatten(-1, (2, 3))
         norm = torch.linalg.vector_norm(direction, dim=-1, keepdim=True)
         unit = torch.where(
             norm >= _TINY_DIRECTION, direction / norm.clamp_min(_TINY_DIRECTION), 0.0
         )
-        m_min, m_max, l_min, l_max = self._bounds(a)
+        m_min, m_max, l_min, _, span = self._bounds(a)
         code = a[..., 6:].clamp(-1.0, 1.0)
-        m = F.softplus((code + 1.0) * 0.5 * (l_max - l_min) + l_min).clamp(m_min, m_max)
+        m = F.softplus((code + 1.0) * 0.5 * span + l_min).clamp(m_min, m_max)
         m = torch.where(code <= -1.0, 0.0, torch.where(code >= 1.0, m_max, m))
-        twist = (unit * m.unsqueeze(-1)).flatten(-2)
-        return twist.numpy() if to_numpy else twist
+        return (unit * m.unsqueeze(-1)).flatten(-2)
 
 
 def _as_tensor(name: str, x: torch.Tensor | np.ndarray, last: int) -> tuple[torch.Tensor, bool]:

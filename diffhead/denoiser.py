@@ -64,33 +64,51 @@ class ResNetBody(nn.Module):
 class Denoiser(nn.Module):
     """Conditional denoiser: (noisy action a (N, A), time t (N,) in [0, 1], cond (N, C)) -> (N, A).
 
-    Predicts the noise (DDPM) or the velocity (flow matching); the head decides which.
+    Predicts the noise (DDPM), the velocity or the clean action (flow matching); the head
+    decides which. With `step_embedding` (shortcut models) it also takes the step size d (N,)
+    in [0, 1], embedded like t by its own MLP and added to the time embedding: the network is
+    told how far the sampler will jump, so one large step can land where many small ones would.
     """
 
-    def __init__(self, action_dim: int, cond_dim: int, width: int, depth: int, time_dim: int):
+    def __init__(
+        self,
+        action_dim: int,
+        cond_dim: int,
+        width: int,
+        depth: int,
+        time_dim: int,
+        step_embedding: bool = False,
+    ) -> None:
         super().__init__()
         self.inp_action = nn.Linear(action_dim, width, bias=False)
         self.inp_cond = nn.Linear(cond_dim, width)
-        self.time_mlp = nn.Sequential(
-            SinusoidalEmbedding(time_dim),
-            nn.Linear(time_dim, width),
-            nn.Mish(),
-            nn.Linear(width, width),
-        )
+        self.time_mlp = _embedding_mlp(time_dim, width)
+        self.step_mlp = _embedding_mlp(time_dim, width) if step_embedding else None
         self.body = ResNetBody(width, depth, action_dim)
 
-    def forward(self, a: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        h = F.mish(self.inp_action(a) + self.inp_cond(cond)) + self.time_mlp(t)
-        return self.body(h)
+    def forward(
+        self, a: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, d: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return self.body(F.mish(self.inp_action(a) + self.inp_cond(cond)) + self._embed(t, d))
+
+    def _embed(self, t: torch.Tensor, d: torch.Tensor | None) -> torch.Tensor:
+        if (d is None) != (self.step_mlp is None):
+            raise ValueError(
+                "the step size d is given exactly when the denoiser embeds it "
+                f"(step_embedding={self.step_mlp is not None})"
+            )
+        emb = self.time_mlp(t)
+        return emb if d is None else emb + self.step_mlp(d)
 
     def prepare(
-        self, cond: torch.Tensor, t_grid: torch.Tensor
+        self, cond: torch.Tensor, t_grid: torch.Tensor, d_grid: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...]]:
         """The step-independent parts of a sampling call, for `step`.
 
-        cond (N, C), t_grid (S,) -> (W_c cond + b (N, W), W_a^T (A, W), S time rows (1, W)).
+        cond (N, C), t_grid (S,) (and d_grid (S,) with a step embedding)
+        -> (W_c cond + b (N, W), W_a^T (A, W), S time rows (1, W)).
         """
-        temb = self.time_mlp(t_grid).unsqueeze(1)
+        temb = self._embed(t_grid, d_grid).unsqueeze(1)
         return self.inp_cond(cond), self.inp_action.weight.t(), temb.unbind(0)
 
     def step(
@@ -98,6 +116,16 @@ class Denoiser(nn.Module):
     ) -> torch.Tensor:
         """forward(a, t_i, cond) from the parts `prepare` returned (same result, fewer ops)."""
         return self.body(F.mish(torch.addmm(cond_proj, a, w_a_t)).add_(temb))
+
+
+def _embedding_mlp(time_dim: int, width: int) -> nn.Sequential:
+    """s (N,) in [0, 1] -> (N, width): sinusoidal features, Linear, Mish, Linear."""
+    return nn.Sequential(
+        SinusoidalEmbedding(time_dim),
+        nn.Linear(time_dim, width),
+        nn.Mish(),
+        nn.Linear(width, width),
+    )
 
 
 class RegressionTrunk(nn.Module):

@@ -8,8 +8,10 @@ share one interface, so either can stand where a regression decoder stood:
     forward(cond) == sample(cond)
 
 Each head is described by a `HeadConfig` (stored as `head.config`, saved next to the weights).
-Sampling defaults: flow 4 Euler steps; DDPM with the DDIM sampler (eta = 0, trailing spacing)
-in 10 steps; `sampler="ddpm"` runs the ancestral sampler over all K = 100 steps.
+The samplers, their default steps and the steps they accept are one table,
+`diffhead.samplers.SAMPLERS`: flow 4 Euler steps; DDPM with the DDIM sampler (eta = 0, trailing
+spacing) in 10 steps, or `sampler="ddpm"`, the ancestral sampler over all K = 100 steps;
+shortcut (a flow head that is also told its step size) in 1, 2, 4, ... steps.
 """
 
 from __future__ import annotations
@@ -27,26 +29,18 @@ from torch import nn
 from diffhead._checks import check_tensor
 from diffhead._config import DictConfig
 from diffhead.denoiser import Denoiser, RegressionTrunk
-from diffhead.schedules import (
-    CosineSchedule,
-    ddpm_denoise,
-    euler_integrate,
-    flow_interpolate,
-    flow_times,
-)
+from diffhead.samplers import SAMPLERS, SHORTCUT_LEVELS, samplers_of
+from diffhead.schedules import CosineSchedule, flow_interpolate
 from diffhead.serialization import load_checkpoint, load_state_dict_strict, save_checkpoint
 
-OBJECTIVES = ("flow", "ddpm", "regression")
+OBJECTIVES = ("flow", "ddpm", "shortcut", "regression")
+FLOW_OBJECTIVES = ("flow", "shortcut")  # the objectives that take a `prediction`
 FLOW_PREDICTIONS = ("data", "velocity")
-SAMPLERS_OF = {"flow": ("euler",), "ddpm": ("ddim", "ddpm"), "regression": ()}
-DEFAULT_STEPS = {"euler": 4, "ddim": 10}  # "ddpm" runs all num_train_steps
+DDPM_PREDICTIONS = (None, "data")  # None: epsilon, the paper's (and the shipped checkpoint's)
+SHORTCUT_FRACTION = 0.25  # share of a shortcut batch trained on self-consistency
 CHECKPOINT_FORMAT = "diffhead.head/1"
 
 H = TypeVar("H", bound="ActionHead")
-
-
-def _default_steps(sampler: str, num_train_steps: int) -> int:
-    return num_train_steps if sampler == "ddpm" else DEFAULT_STEPS[sampler]
 
 
 @dataclass(frozen=True)
@@ -57,21 +51,27 @@ class HeadConfig(DictConfig):
         cond_dim: C, width of the condition vector.
         action_dim: D, per-step action width (8 for the velocity codec).
         horizon: H, actions per chunk.
-        objective: "flow" | "ddpm" (DiffusionHead) or "regression" (RegressionHead).
+        objective: "flow" | "ddpm" | "shortcut" (DiffusionHead) or "regression"
+            (RegressionHead).
         width, depth: trunk width and number of residual blocks.
-        steps: default sampling steps; None resolves to 4 (euler), 10 (ddim) or
-            num_train_steps (ddpm). Always None for regression.
-        sampler: "euler" (flow), "ddim" | "ddpm" (ddpm); None resolves to the first of these.
+        steps: default sampling steps; None resolves to the sampler's default in
+            `diffhead.samplers.SAMPLERS`. Always None for regression.
+        sampler: a name in `SAMPLERS` of this objective ("euler" for flow, "ddim" | "ddpm" for
+            ddpm, "shortcut" for shortcut); None resolves to the objective's first.
         num_train_steps: K, DDPM training steps (cosine schedule).
         time_dim: sinusoidal time-embedding features.
-        prediction: flow only. "data" (default): the network predicts the clean action x_hat,
-            the sampler's velocity is v = (x_hat - z_t) / (1 - t), and the loss is
+        prediction: flow and shortcut. "data" (default): the network predicts the clean action
+            x_hat, the sampler's velocity is v = (x_hat - z_t) / (1 - t), and the loss is
             |x_hat - x|^2 = (1 - t)^2 |v_hat - (x - eps)|^2, the paper's velocity loss
             weighted by (1 - t)^2. "velocity": the network predicts v = x - eps directly, the
             paper's Algorithm 1 unweighted. With a deterministic expert the unweighted loss is
             dominated by t near 1, where any error in x is amplified by 1 / (1 - t), and it
             learns the servo map far more slowly (README, "Design choices"); the sampler never
-            queries t > 1 - 1/steps. None for ddpm and regression.
+            queries t > 1 - 1/steps. The same choice for shortcut heads. DDPM: None
+            (epsilon prediction, the paper's) or "data" (the network predicts x0 and the loss
+            is |x0_hat - x|^2): epsilon's loss weights the x0 error by alpha_bar / (1 - alpha_bar),
+            almost nothing at the noisy steps where DDIM fixes the action, and the condition is
+            barely learned there (benchmarks/ddpm_diagnosis.py). None for regression.
         temperature: default scale of the sampler's initial noise, in [0, 1] (1 for
             regression). 1 samples the learned distribution; 0 starts from z = 0, so the action
             is a deterministic, smooth function of the condition: the right default for a
@@ -102,31 +102,45 @@ class HeadConfig(DictConfig):
             raise ValueError(
                 f"unknown objective {self.objective!r}; valid: {', '.join(OBJECTIVES)}"
             )
-        valid = SAMPLERS_OF[self.objective]
-        if self.objective == "flow":
+        if self.objective in FLOW_OBJECTIVES:
             prediction = "data" if self.prediction is None else self.prediction
             if prediction not in FLOW_PREDICTIONS:
-                raise ValueError(f"unknown flow prediction {prediction!r}; valid: "
-                                 f"{', '.join(FLOW_PREDICTIONS)}")  # fmt: skip
+                raise ValueError(
+                    f"unknown flow prediction {prediction!r}; valid: {', '.join(FLOW_PREDICTIONS)}"
+                )
             object.__setattr__(self, "prediction", prediction)
+        elif self.objective == "ddpm":
+            if self.prediction not in DDPM_PREDICTIONS:
+                raise ValueError(
+                    f"unknown ddpm prediction {self.prediction!r}; valid: None (epsilon), 'data'"
+                )
         elif self.prediction is not None:
-            raise ValueError(f"prediction applies to flow only, not {self.objective!r}")
+            raise ValueError(
+                f"prediction applies to flow, shortcut and ddpm heads, not {self.objective!r}"
+            )
         object.__setattr__(self, "temperature", _check_temperature(self.temperature))
         if self.objective == "regression":
             if self.sampler is not None or self.steps is not None or self.temperature != 1.0:
-                raise ValueError("a regression head has no sampler, steps or temperature; "
-                                 "leave them at their defaults")
+                raise ValueError(
+                    "a regression head has no sampler, steps or temperature; "
+                    "leave them at their defaults"
+                )
             return
-        sampler = valid[0] if self.sampler is None else self.sampler
-        if sampler not in valid:
-            raise ValueError(
-                f"unknown sampler {sampler!r} for objective {self.objective!r}; "
-                f"valid: {', '.join(valid)}"
-            )
-        object.__setattr__(self, "sampler", sampler)
-        steps = _default_steps(sampler, self.num_train_steps) if self.steps is None else self.steps
-        _check_steps(steps, sampler, self.num_train_steps)
+        sampler = samplers_of(self.objective)[0] if self.sampler is None else self.sampler
+        object.__setattr__(self, "sampler", _check_sampler(sampler, self.objective))
+        entry = SAMPLERS[sampler]
+        steps = entry.default_steps(self.num_train_steps) if self.steps is None else self.steps
+        entry.check(steps, self.num_train_steps)
         object.__setattr__(self, "steps", steps)
+
+
+def _check_sampler(sampler: object, objective: str) -> str:
+    valid = samplers_of(objective)
+    if sampler not in valid:
+        raise ValueError(
+            f"unknown sampler {sampler!r} for objective {objective!r}; valid: {', '.join(valid)}"
+        )
+    return sampler  # type: ignore[return-value]
 
 
 def _check_int(name: str, value: object, minimum: int) -> None:
@@ -139,16 +153,6 @@ def _check_temperature(value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
         raise ValueError(f"temperature must be a number in [0, 1], got {value!r}")
     return float(value)
-
-
-def _check_steps(steps: object, sampler: str, num_train_steps: int) -> None:
-    _check_int("steps", steps, minimum=1)
-    if sampler == "ddpm" and steps != num_train_steps:
-        raise ValueError(
-            f"the ddpm sampler runs all num_train_steps={num_train_steps} steps, got steps={steps}"
-        )
-    if sampler == "ddim" and steps > num_train_steps:
-        raise ValueError(f"ddim steps must be <= num_train_steps={num_train_steps}, got {steps}")
 
 
 class ActionHead(nn.Module, ABC):
@@ -226,10 +230,16 @@ class DiffusionHead(ActionHead):
     """A conditional generative head (paper section III.C-III.E).
 
     objective="flow" (paper Algorithm 1): t ~ U(0, 1), z_t = t x + (1 - t) eps, the denoiser
-    regresses the velocity x - eps; sampling integrates it with `steps` Euler steps (default 4).
+    regresses the velocity x - eps (or the clean action, `prediction`); sampling integrates it
+    with `steps` Euler steps (default 4).
     objective="ddpm": cosine schedule with K = num_train_steps (100) steps, epsilon prediction;
     sampler "ddim" (eta = 0, trailing spacing, default 10 steps) or "ddpm" (ancestral, all K).
-    Both clip the result to [-1, 1] (DDPM also clips its x0 prediction at every step).
+    objective="shortcut" (shortcut models, Frans et al. 2024): a flow head whose denoiser is
+    also told the step size d. Most of a batch trains flow matching at d = 0; a quarter
+    (SHORTCUT_FRACTION) trains self-consistency, one step of 2d equal to two steps of d, so
+    that 1 or 2 large steps land on a mode where a plain flow's few steps point at the
+    conditional mean. Sampling takes 1, 2, 4, ... steps (default SHORTCUT_STEPS).
+    All clip the result to [-1, 1] (DDPM also clips its x0 prediction at every step).
 
     Shapes: cond (B, C) -> action (B, H, D), with C = cond_dim, H = horizon, D = action_dim.
     """
@@ -252,20 +262,34 @@ class DiffusionHead(ActionHead):
     ) -> None:
         super().__init__()
         config = HeadConfig(
-            cond_dim, action_dim, horizon, objective, width, depth, steps, sampler,
-            num_train_steps, time_dim, prediction, temperature,
-        )  # fmt: skip
+            cond_dim,
+            action_dim,
+            horizon,
+            objective,
+            width,
+            depth,
+            steps,
+            sampler,
+            num_train_steps,
+            time_dim,
+            prediction,
+            temperature,
+        )
         if config.objective == "regression":
-            raise ValueError("objective 'regression' is RegressionHead; valid here: flow, ddpm")
+            valid = ", ".join(o for o in OBJECTIVES if o != "regression")
+            raise ValueError(f"objective 'regression' is RegressionHead; valid here: {valid}")
         self.config = config
         flat = horizon * action_dim
-        self.denoiser = Denoiser(flat, cond_dim, width, depth, time_dim)
+        self.denoiser = Denoiser(
+            flat, cond_dim, width, depth, time_dim, step_embedding=objective == "shortcut"
+        )
         self.schedule = CosineSchedule(num_train_steps) if objective == "ddpm" else None
 
     def loss(
         self, cond: torch.Tensor, action: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
-        """Mean squared error of the velocity (flow) or noise (ddpm) prediction.
+        """Mean squared error of the prediction: velocity or clean action (flow, shortcut),
+        noise or clean action (ddpm).
 
         cond (B, C), action (B, H, D) clean targets in [-1, 1]; `generator` draws t and eps.
         """
@@ -273,6 +297,8 @@ class DiffusionHead(ActionHead):
         x = self._check_action(action, cond.shape[0])
         B = x.shape[0]
         eps = torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
+        if self.config.objective == "shortcut":
+            return self._shortcut_loss(cond, x, eps, generator)
         if self.schedule is None:
             t = torch.rand(B, generator=generator, dtype=x.dtype, device=x.device)
             pred = self.denoiser(flow_interpolate(x, eps, t), t, cond)
@@ -280,7 +306,74 @@ class DiffusionHead(ActionHead):
         K = self.schedule.num_steps
         k = torch.randint(0, K, (B,), generator=generator, device=x.device)
         a_k = self.schedule.add_noise(x, eps, k)
-        return F.mse_loss(self.denoiser(a_k, k.to(x.dtype) / K, cond), eps)
+        target = x if self.config.prediction == "data" else eps
+        return F.mse_loss(self.denoiser(a_k, k.to(x.dtype) / K, cond), target)
+
+    def _shortcut_loss(
+        self, cond: torch.Tensor, x: torch.Tensor, eps: torch.Tensor, generator
+    ) -> torch.Tensor:
+        """Flow matching at d = 0 on most rows, self-consistency on the first SHORTCUT_FRACTION.
+
+        Self-consistency rows: a level j ~ U{0 .. L-1} gives a step d = 2^-(j+1), t is drawn
+        from the grid {0, d, 2d, ...} with t + 2d <= 1, and the target for one 2d step from z_t
+        is the mean of two d steps of the same network, computed without gradient:
+            s_1 = v(z_t, t, d),  s_2 = v(z_t + d s_1, t + d, d),
+            target of v(z_t, t, 2d) = (s_1 + s_2) / 2,
+        where the finest d (2^-L) is told to the network as d = 0 (the flow-matching velocity).
+        With prediction "data" the velocity target s becomes the clean-action target
+        z_t + (1 - t) s, so both terms are weighted like the flow head's loss.
+        """
+        B, dtype, device = x.shape[0], x.dtype, x.device
+        n = int(B * SHORTCUT_FRACTION)
+        L = SHORTCUT_LEVELS
+        j = torch.randint(0, L, (n,), generator=generator, device=device)
+        d = torch.pow(2.0, -(j + 1).to(dtype))
+        positions = torch.pow(2.0, (j + 1).to(dtype)) - 1  # t + 2d <= 1
+        u = torch.rand(n, generator=generator, dtype=dtype, device=device)
+        t_sc = torch.floor(u * positions) * d
+        t = torch.cat([t_sc, torch.rand(B - n, generator=generator, dtype=dtype, device=device)])
+        z = flow_interpolate(x, eps, t)
+        pred = self.denoiser(z, t, cond, torch.cat([2 * d, d.new_zeros(B - n)]))
+        data = self.config.prediction == "data"
+        with torch.no_grad():
+            z0, c0, tv = z[:n], cond[:n], t_sc.unsqueeze(1)
+            d_told = torch.where(j + 1 == L, 0.0, d)
+            dv = d.unsqueeze(1)
+            s1 = self._velocity(self.denoiser(z0, t_sc, c0, d_told), z0, tv)
+            z1 = z0 + dv * s1
+            s2 = self._velocity(self.denoiser(z1, t_sc + d, c0, d_told), z1, tv + dv)
+            s = 0.5 * (s1 + s2)
+            target_sc = z0 + (1 - tv) * s if data else s
+        target_fm = x[n:] if data else x[n:] - eps[n:]
+        return F.mse_loss(pred, torch.cat([target_sc, target_fm]))
+
+    def _velocity(self, out: torch.Tensor, z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The velocity a denoiser output means at (z, t): (x_hat - z) / (1 - t) for "data"."""
+        return (out - z) / (1 - t) if self.config.prediction == "data" else out
+
+    def resolve(
+        self,
+        steps: int | None = None,
+        sampler: str | None = None,
+        temperature: float | None = None,
+    ) -> tuple[str, int, float]:
+        """(sampler, steps, temperature) a `sample` call with these overrides runs, validated.
+
+        None keeps the config's value; steps None with another sampler is that sampler's
+        default. ValueError when the sampler or steps are not in `diffhead.samplers.SAMPLERS`
+        for this objective.
+        """
+        cfg = self.config
+        sampler = cfg.sampler if sampler is None else _check_sampler(sampler, cfg.objective)
+        entry = SAMPLERS[sampler]
+        if steps is None:
+            steps = (
+                cfg.steps if sampler == cfg.sampler else entry.default_steps(cfg.num_train_steps)
+            )
+        else:
+            entry.check(steps, cfg.num_train_steps)
+        temperature = cfg.temperature if temperature is None else _check_temperature(temperature)
+        return sampler, steps, temperature
 
     @torch.no_grad()
     def sample(
@@ -296,46 +389,52 @@ class DiffusionHead(ActionHead):
 
         steps: None = the config's steps for the config's sampler (else that sampler's default).
         generator: draws the initial noise (and the DDPM per-step noise); None = global RNG.
-        sampler: "euler" (flow); "ddim" | "ddpm" (ddpm); None = the config's.
+        sampler: a name in `diffhead.samplers.SAMPLERS` for this objective; None = the config's.
         temperature: scale of the initial noise, in [0, 1]; None = the config's (default 1).
             1 samples the learned distribution; 0 starts every draw from z = 0.
         """
-        cfg = self.config
-        sampler = cfg.sampler if sampler is None else sampler
-        if sampler not in SAMPLERS_OF[cfg.objective]:
-            valid = ", ".join(SAMPLERS_OF[cfg.objective])
-            raise ValueError(f"unknown sampler {sampler!r} for {cfg.objective}; valid: {valid}")
-        if steps is None:
-            steps = cfg.steps if sampler == cfg.sampler else None
-            steps = _default_steps(sampler, cfg.num_train_steps) if steps is None else steps
-        _check_steps(steps, sampler, cfg.num_train_steps)
-        temperature = cfg.temperature if temperature is None else _check_temperature(temperature)
-        cond = self._check_cond(cond)
-        B, dtype, device = cond.shape[0], cond.dtype, cond.device
-        z = torch.randn(B, cfg.horizon * cfg.action_dim, generator=generator, dtype=dtype,
-                        device=device)  # fmt: skip
+        plan = self.resolve(steps, sampler, temperature)
+        return self.draw(self._check_cond(cond), *plan, generator=generator)
+
+    @torch.no_grad()
+    def draw(
+        self,
+        cond: torch.Tensor,
+        sampler: str,
+        steps: int,
+        temperature: float,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """`sample` without input checks, for callers that validated cond (B, C) in the head's
+        dtype and (sampler, steps, temperature) with `resolve` (ServoPolicy.act does both).
+
+        Draws z ~ N(0, I) (B, H*D) from `generator`, scales it by `temperature` and runs
+        `denoise`. Returns (B, H, D) in [-1, 1].
+        """
+        B = cond.shape[0]
+        z = torch.randn(
+            B,
+            self.config.horizon * self.config.action_dim,
+            generator=generator,
+            dtype=cond.dtype,
+            device=cond.device,
+        )
         if temperature != 1.0:  # the default samples with no extra op
             z.mul_(temperature)
-        den = self.denoiser
-        if self.schedule is None:
-            c, w, temb = den.prepare(cond, flow_times(steps).to(device, dtype))
-            if cfg.prediction == "data":  # v = (x_hat - z) / (1 - t_i), t_i = i / steps
-                def velocity(z, i):
-                    return (den.step(z, c, w, temb[i]) - z).mul_(steps / (steps - i))
-            else:
-                def velocity(z, i):
-                    return den.step(z, c, w, temb[i])
-            z = euler_integrate(velocity, z, steps)
-        else:
-            coef = self.schedule.coefficients(sampler, steps)
-            t = torch.tensor(coef.k, dtype=dtype, device=device) / cfg.num_train_steps
-            c, w, temb = den.prepare(cond, t)
-            noise = None
-            if sampler == "ddpm":
-                noise = torch.randn((steps, *z.shape), generator=generator, dtype=dtype,
-                                    device=device)  # fmt: skip
-            z = ddpm_denoise(lambda a, i: den.step(a, c, w, temb[i]), z, coef, noise)
-        return z.clamp_(-1.0, 1.0).view(B, cfg.horizon, cfg.action_dim)
+        return self.denoise(cond, z, sampler, steps, generator)
+
+    def denoise(
+        self,
+        cond: torch.Tensor,
+        z: torch.Tensor,
+        sampler: str,
+        steps: int,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """The sampler run from a given initial state: cond (B, C), z (B, H*D) -> (B, H, D),
+        clipped to [-1, 1]. A fixed op sequence for deterministic samplers (traceable)."""
+        z = SAMPLERS[sampler].run(self, cond, z, steps, generator)
+        return z.clamp_(-1.0, 1.0).view(cond.shape[0], self.config.horizon, self.config.action_dim)
 
 
 class RegressionHead(ActionHead):
@@ -368,6 +467,12 @@ class RegressionHead(ActionHead):
         cond = self._check_cond(cond)
         return F.mse_loss(self.trunk(cond), self._check_action(action, cond.shape[0]))
 
+    def resolve(self, steps: int | None = None) -> tuple[()]:
+        """No sampling plan (the interface of `DiffusionHead.resolve`); steps must be None."""
+        if steps is not None:
+            raise ValueError(f"a RegressionHead takes no sampling steps, got steps={steps}")
+        return ()
+
     @torch.no_grad()
     def sample(
         self,
@@ -376,9 +481,12 @@ class RegressionHead(ActionHead):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """The prediction clipped to [-1, 1]: cond (B, C) -> (B, H, D)."""
-        if steps is not None:
-            raise ValueError(f"a RegressionHead takes no sampling steps, got steps={steps}")
-        cond = self._check_cond(cond)
+        self.resolve(steps)
+        return self.draw(self._check_cond(cond))
+
+    @torch.no_grad()
+    def draw(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """`sample` without input checks, for callers that validated cond (B, C)."""
         pred = self.trunk(cond).clamp_(-1.0, 1.0)
         return pred.view(cond.shape[0], self.horizon, self.action_dim)
 
@@ -391,7 +499,16 @@ def build_head(config: HeadConfig) -> ActionHead:
     if c.objective == "regression":
         return RegressionHead(c.cond_dim, c.action_dim, c.horizon, width=c.width, depth=c.depth)
     return DiffusionHead(
-        c.cond_dim, c.action_dim, c.horizon, objective=c.objective, width=c.width,
-        depth=c.depth, steps=c.steps, sampler=c.sampler, num_train_steps=c.num_train_steps,
-        time_dim=c.time_dim, prediction=c.prediction, temperature=c.temperature,
-    )  # fmt: skip
+        c.cond_dim,
+        c.action_dim,
+        c.horizon,
+        objective=c.objective,
+        width=c.width,
+        depth=c.depth,
+        steps=c.steps,
+        sampler=c.sampler,
+        num_train_steps=c.num_train_steps,
+        time_dim=c.time_dim,
+        prediction=c.prediction,
+        temperature=c.temperature,
+    )

@@ -11,6 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
+import torch
+
+MAX_NORMALIZED = 1e6
+"""Largest |x| `ServoObs.validate` accepts in `current` / `desired` (tan of 89.99994 deg): far
+beyond any image, and far below where a network's activations overflow float32."""
 
 
 @dataclass
@@ -28,6 +33,10 @@ class ServoObs:
 
     Only experts, classical baselines and the "w/ Pose" variant may read the privileged fields;
     they are None for observations that come from real images.
+
+    Any array-like is accepted (numpy arrays, CPU torch tensors, nested lists) and stored as a
+    numpy array; something that is not one raises TypeError naming the field. `validate`
+    checks shapes, dtypes and finiteness.
     """
 
     current: np.ndarray
@@ -36,6 +45,27 @@ class ServoObs:
     points: np.ndarray | None = None
     points_star: np.ndarray | None = None
     pose: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None or isinstance(value, np.ndarray):
+                continue
+            if isinstance(value, torch.Tensor):
+                value = value.detach().cpu().numpy()
+            try:
+                array = np.asarray(value)
+            except (TypeError, ValueError) as err:
+                raise TypeError(
+                    f"ServoObs.{f.name} must be an array (numpy, torch or nested "
+                    f"lists), got {type(value).__name__}: {err}"
+                ) from None
+            if array.dtype == object:
+                raise TypeError(
+                    f"ServoObs.{f.name} must be a numeric array, got "
+                    f"{type(value).__name__} of objects or of ragged rows"
+                )
+            setattr(self, f.name, array)
 
     @property
     def batch_size(self) -> int:
@@ -52,6 +82,11 @@ class ServoObs:
     def validate(self) -> ServoObs:
         """Check shapes and finiteness; raise ValueError saying what was expected. Returns self."""
         cur = np.asarray(self.current)
+        if self.valid is None:
+            raise ValueError(
+                "ServoObs.valid must be a (B, N) bool array (True where a point is "
+                "detected), got None"
+            )
         if cur.ndim != 4 or cur.shape[-1] != 2:
             raise ValueError(f"ServoObs.current must be (B, n_obs, N, 2), got {cur.shape}")
         b, _, n, _ = cur.shape
@@ -70,14 +105,25 @@ class ServoObs:
                 raise ValueError(f"ServoObs.{name} must be {shape}, got {tuple(np.shape(value))}")
         for f in fields(self):
             value = getattr(self, f.name)
-            if value is not None and f.name != "valid" and not np.all(np.isfinite(value)):
+            if value is None or f.name == "valid":
+                continue
+            dtype = np.asarray(value).dtype
+            if dtype.kind not in "iuf":
+                raise ValueError(f"ServoObs.{f.name} must hold real numbers, got dtype {dtype}")
+            if not np.all(np.isfinite(value)):
                 raise ValueError(f"ServoObs.{f.name} contains NaN or inf")
+            if f.name in ("current", "desired") and np.size(value):
+                peak = float(np.abs(np.asarray(value, dtype=np.float64)).max())  # int64 min too
+                if peak > MAX_NORMALIZED:
+                    raise ValueError(
+                        f"ServoObs.{f.name} holds |x| = {peak:g}, beyond {MAX_NORMALIZED:g}: a "
+                        "normalized coordinate is tan(angle off the optical axis), and no "
+                        "image shows a point that far off it"
+                    )
+        mask = np.asarray(self.valid).dtype
+        if mask.kind != "b":
+            raise ValueError(
+                f"ServoObs.valid must be a bool array, got dtype {mask}; a float "
+                "or int mask is not cast"
+            )
         return self
-
-    def select(self, index) -> ServoObs:
-        """The observations of a subset of the batch (`index` as for numpy, on axis 0)."""
-        kwargs = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            kwargs[f.name] = None if value is None else value[index]
-        return ServoObs(**kwargs)

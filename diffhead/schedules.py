@@ -1,10 +1,10 @@
-"""Noise schedules and samplers: cosine DDPM (with DDPM / DDIM samplers) and flow matching.
+"""Noise schedules and sampler kernels: cosine DDPM (DDPM / DDIM coefficients) and flow matching.
 
 Index convention (DDPM): step index k = 0 .. K-1 here is the paper's k + 1, so index 0 is the
 least noisy step (alpha_bar close to 1) and index K-1 the noisiest (a_K ~ N(0, I) at sampling).
 
-Both DDPM samplers run the same two-line update per step, with per-step Python-float
-coefficients precomputed once per step count:
+Both DDPM samplers run the same two-line update per step (`ddpm_denoise`), with per-step
+Python-float coefficients precomputed once (`ddpm_coefficients`, `ddim_coefficients(steps)`):
 
     x0_hat = clip(A * a - B * eps_hat, -1, 1)        # predicted clean action, clipped
     a      = P * x0_hat + Q * a  (+ sigma * z)       # next (less noisy) action
@@ -12,6 +12,8 @@ coefficients precomputed once per step count:
 Flow matching (paper Algorithm 1): t = 0 is noise, t = 1 is data, z_t = t x + (1 - t) eps, the
 network regresses the velocity u = x - eps, and sampling integrates dz/dt = u with `steps` Euler
 steps from t = 0 to t = 1.
+
+Which sampler a head runs, with which steps, is the table in `diffhead.samplers`.
 """
 
 from __future__ import annotations
@@ -22,8 +24,6 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-
-SAMPLERS = ("ddim", "ddpm")
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,7 @@ class CosineSchedule(nn.Module):
         }
         for name, value in buffers.items():
             self.register_buffer(name, value.float(), persistent=False)
-        self._coefficients: dict[tuple[str, int], StepCoefficients] = {}
+        self._coefficients: dict[str | int, StepCoefficients] = {}  # "ddpm" or steps
 
     def add_noise(self, x0: torch.Tensor, eps: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Forward process a_k = sqrt(alpha_bar_k) x0 + sqrt(1 - alpha_bar_k) eps.
@@ -94,60 +94,68 @@ class CosineSchedule(nn.Module):
             + self.sqrt_one_minus_alpha_bar[k].view(view).to(x0.dtype) * eps
         )
 
-    def coefficients(self, sampler: str, steps: int | None = None) -> StepCoefficients:
-        """Precomputed (cached) update coefficients for `sampler` in SAMPLERS.
+    def ddpm_coefficients(self) -> StepCoefficients:
+        """The ancestral sampler over all K steps (cached), k = K-1 .. 0.
 
-        "ddpm": the ancestral sampler over all K steps (`steps` must be None or K); noise std
-        sigma_k = sqrt(posterior_variance_k), none after the last step.
-        "ddim": eta = 0 (deterministic) over `steps` steps with "trailing" spacing:
-        k_i = round(K - i K / steps) - 1 for i = 0 .. steps-1, so the first step starts at K-1.
+        Each step lands on the posterior mean of q(a_{k-1} | a_k, x0_hat),
+            P = sqrt(ab_{k-1}) beta_k / (1 - ab_k),  Q = sqrt(alpha_k) (1 - ab_{k-1}) / (1 - ab_k),
+        and adds noise of std sigma_k = sqrt(posterior_variance_k) (0 after the last step).
         """
-        K = self.num_steps
-        if sampler not in SAMPLERS:
-            raise ValueError(f"unknown sampler {sampler!r}; valid: {', '.join(SAMPLERS)}")
-        if sampler == "ddpm" and steps not in (None, K):
-            raise ValueError(f"the ddpm sampler runs all K={K} steps, got steps={steps}")
-        steps = K if steps is None else steps
-        if not 1 <= steps <= K:
-            raise ValueError(f"steps must be in [1, {K}], got {steps}")
-        key = (sampler, steps)
-        if key not in self._coefficients:
-            self._coefficients[key] = self._compute(sampler, steps)
-        return self._coefficients[key]
+        if "ddpm" not in self._coefficients:
+            self._coefficients["ddpm"] = self._ddpm()
+        return self._coefficients["ddpm"]
 
-    def _compute(self, sampler: str, steps: int) -> StepCoefficients:
-        K = self.num_steps
-        ab = self._f64["alpha_bar"]
-        if sampler == "ddpm":
-            ks = list(range(K - 1, -1, -1))
-        else:
-            ks = [round(K - i * K / steps) - 1 for i in range(steps)]
+    def ddim_coefficients(self, steps: int) -> StepCoefficients:
+        """DDIM with eta = 0 (deterministic) over `steps` in [1, K] steps (cached).
+
+        "Trailing" spacing: k_i = round(K - i K / steps) - 1 for i = 0 .. steps-1, so the first
+        step starts at K-1 and the last lands on clean data (alpha_bar = 1).
+        """
+        check_ddim_steps(steps, self.num_steps)
+        if steps not in self._coefficients:
+            self._coefficients[steps] = self._ddim(steps)
+        return self._coefficients[steps]
+
+    def _ddpm(self) -> StepCoefficients:
+        f64 = self._f64
+        ks = list(range(self.num_steps - 1, -1, -1))
         A, B, P, Q, sigma = [], [], [], [], []
+        for k in ks:
+            ab_k, ab_prev = float(f64["alpha_bar"][k]), float(f64["alpha_bar_prev"][k])
+            alpha_k = float(f64["alpha"][k])
+            A.append(1 / math.sqrt(ab_k))
+            B.append(math.sqrt(1 - ab_k) / math.sqrt(ab_k))
+            P.append(math.sqrt(ab_prev) * (1 - alpha_k) / (1 - ab_k))
+            Q.append(math.sqrt(alpha_k) * (1 - ab_prev) / (1 - ab_k))
+            sigma.append(math.sqrt((1 - alpha_k) * (1 - ab_prev) / (1 - ab_k)))  # 0 at k = 0
+        return StepCoefficients(tuple(ks), tuple(A), tuple(B), tuple(P), tuple(Q), tuple(sigma))
+
+    def _ddim(self, steps: int) -> StepCoefficients:
+        ab = self._f64["alpha_bar"]
+        K = self.num_steps
+        ks = [round(K - i * K / steps) - 1 for i in range(steps)]
+        A, B, P, Q = [], [], [], []
         for i, k in enumerate(ks):
             # ab_prev: alpha_bar of the step we land on (1 after the last step: clean data)
-            if sampler == "ddpm":
-                ab_prev = float(self._f64["alpha_bar_prev"][k])
-            else:
-                ab_prev = float(ab[ks[i + 1]]) if i + 1 < len(ks) else 1.0
+            ab_prev = float(ab[ks[i + 1]]) if i + 1 < len(ks) else 1.0
             ab_k = float(ab[k])
             A.append(1 / math.sqrt(ab_k))
             B.append(math.sqrt(1 - ab_k) / math.sqrt(ab_k))
-            if sampler == "ddpm":
-                # posterior mean of q(a_prev | a_k, x0):
-                # sqrt(ab_prev) beta_k / (1 - ab_k) x0 + sqrt(alpha_k) (1 - ab_prev)/(1 - ab_k) a_k
-                alpha_k = float(self._f64["alpha"][k])
-                P.append(math.sqrt(ab_prev) * (1 - alpha_k) / (1 - ab_k))
-                Q.append(math.sqrt(alpha_k) * (1 - ab_prev) / (1 - ab_k))
-                var = (1 - alpha_k) * (1 - ab_prev) / (1 - ab_k)
-                sigma.append(math.sqrt(var))  # 0 at k = 0: the last step adds no noise
-            else:
-                # DDIM, eta = 0: a_prev = sqrt(ab_prev) x0 + sqrt(1 - ab_prev) eps, with eps
-                # re-derived from the clipped x0: eps = (a - sqrt(ab_k) x0) / sqrt(1 - ab_k)
-                ratio = math.sqrt(1 - ab_prev) / math.sqrt(1 - ab_k)
-                P.append(math.sqrt(ab_prev) - ratio * math.sqrt(ab_k))
-                Q.append(ratio)
-                sigma.append(0.0)
-        return StepCoefficients(tuple(ks), tuple(A), tuple(B), tuple(P), tuple(Q), tuple(sigma))
+            # a_prev = sqrt(ab_prev) x0 + sqrt(1 - ab_prev) eps, with eps re-derived from the
+            # clipped x0: eps = (a - sqrt(ab_k) x0) / sqrt(1 - ab_k)
+            ratio = math.sqrt(1 - ab_prev) / math.sqrt(1 - ab_k)
+            P.append(math.sqrt(ab_prev) - ratio * math.sqrt(ab_k))
+            Q.append(ratio)
+        zeros = (0.0,) * steps
+        return StepCoefficients(tuple(ks), tuple(A), tuple(B), tuple(P), tuple(Q), zeros)
+
+
+def check_ddim_steps(steps: object, num_steps: int) -> None:
+    """DDIM runs 1 .. K steps of a K-step schedule: ValueError naming the range otherwise."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= num_steps:
+        raise ValueError(
+            f"ddim steps must be an int in [1, num_train_steps={num_steps}], got {steps!r}"
+        )
 
 
 def flow_interpolate(x: torch.Tensor, eps: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -182,17 +190,24 @@ def ddpm_denoise(
     a: torch.Tensor,
     coef: StepCoefficients,
     noise: torch.Tensor | None = None,
+    *,
+    x0_model: bool = False,
 ) -> torch.Tensor:
     """Run a DDPM/DDIM reverse chain from a = a_K ~ N(0, I) down to the clean action.
 
-    eps_model(a, i) predicts the noise at step i of `coef` (step index coef.k[i]); `noise`
-    (len(coef.k), *a.shape) holds the fresh N(0, I) draws, needed when any coef.sigma > 0.
-    The predicted clean action is clipped to [-1, 1] at every step.
+    eps_model(a, i) predicts the noise at step i of `coef` (step index coef.k[i]), or, with
+    `x0_model`, the clean action x0_hat itself (used as is: no 1/sqrt(alpha_bar) amplification
+    of its error at the noisy end); `noise` (len(coef.k), *a.shape) holds the fresh N(0, I)
+    draws, needed when any coef.sigma > 0. The predicted clean action is clipped to [-1, 1] at
+    every step.
     """
     if noise is None and any(coef.sigma):
         raise ValueError("this sampler adds noise at every step: pass noise (steps, *a.shape)")
     for i in range(len(coef.k)):
-        x0 = torch.mul(a, coef.A[i]).sub_(eps_model(a, i), alpha=coef.B[i]).clamp_(-1.0, 1.0)
+        if x0_model:
+            x0 = eps_model(a, i).clamp_(-1.0, 1.0)
+        else:
+            x0 = torch.mul(a, coef.A[i]).sub_(eps_model(a, i), alpha=coef.B[i]).clamp_(-1.0, 1.0)
         a = x0.mul_(coef.P[i]).add_(a, alpha=coef.Q[i])
         if coef.sigma[i] > 0:
             a.add_(noise[i], alpha=coef.sigma[i])

@@ -3,18 +3,29 @@
 A checkpoint named `path` is the pair `<stem>.safetensors` and `<stem>.json`, where `stem` is
 `path` with a trailing ".safetensors" or ".json" removed: "runs/head", "runs/head.json" and
 "runs/head.safetensors" all name the same checkpoint.
+
+Crash safety: every file is written whole under a unique temporary name, fsynced, then renamed
+over the final name (`atomic_write`), and the weights file carries a copy of the config in its
+safetensors metadata. The weights are renamed first, the JSON second, so the states a crash can
+leave are: the old pair, new weights beside the old JSON, or the new pair. The loader takes the
+config stored inside the weights file whenever there is one, so each of those states loads one
+complete version, never new weights with an old config. Checkpoints without the embedded copy
+(older files, those shipped in `diffhead/checkpoints/`) load from their JSON, as before.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import tempfile
+import warnings
 from pathlib import Path
 
 import torch
 from torch import nn
 
 _SUFFIXES = (".safetensors", ".json")
+_CONFIG_KEY = "diffhead.config"  # the safetensors metadata entry holding the config's JSON
 
 
 def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
@@ -24,16 +35,62 @@ def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
     return stem.parent / (stem.name + ".safetensors"), stem.parent / (stem.name + ".json")
 
 
+def _default_mode() -> int:
+    """The mode `open()` gives a new file under the current umask (0o666 & ~umask)."""
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def fsync_dir(folder: str | os.PathLike) -> None:
+    """Flush a folder's entries (renames, new files) to disk."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
+    """Write `data` to `path` so that `path` holds either its old content or all of `data`.
+
+    The bytes go to a uniquely named temporary file in the same folder (two writers never share
+    it), are fsynced, get the mode a plain `open()` would give, and are renamed over `path`
+    with `os.replace`; the folder is fsynced after the rename. Parent folders are created.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+        os.fsync(fd)
+        os.fchmod(fd, _default_mode())
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    os.close(fd)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    fsync_dir(path.parent)
+    return path
+
+
 def save_checkpoint(
     path: str | os.PathLike, tensors: dict[str, torch.Tensor], config: dict
 ) -> tuple[Path, Path]:
     """Write `tensors` to <stem>.safetensors and the JSON-serializable `config` to <stem>.json.
 
-    Tensors are saved from CPU copies, bit-exactly. Parent folders are created. Each file is
-    written to a temporary name and then renamed, so a crash never leaves half a checkpoint
-    file under the final name. Returns the two paths.
+    Tensors are saved from CPU copies, bit-exactly; the weights file also holds the config (its
+    metadata entry "diffhead.config"), which makes the pair crash-safe (module docstring).
+    Parent folders are created. Returns the two paths.
     """
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     weights, cfg = checkpoint_paths(path)
     bad = [k for k, v in tensors.items() if not isinstance(v, torch.Tensor)]
@@ -43,28 +100,66 @@ def save_checkpoint(
         text = json.dumps(config, indent=2, sort_keys=True)
     except TypeError as err:
         raise TypeError(f"config must be JSON-serializable: {err}") from err
-    weights.parent.mkdir(parents=True, exist_ok=True)
     # clone: safetensors refuses tensors that share storage (views, tied weights)
     cpu = {k: v.detach().to("cpu", copy=True).contiguous() for k, v in tensors.items()}
-    tmp_w, tmp_c = weights.with_name(weights.name + ".tmp"), cfg.with_name(cfg.name + ".tmp")
-    save_file(cpu, str(tmp_w))
-    tmp_c.write_text(text + "\n")
-    os.replace(tmp_w, weights)
-    os.replace(tmp_c, cfg)
+    atomic_write(weights, save(cpu, metadata={_CONFIG_KEY: text}))
+    atomic_write(cfg, (text + "\n").encode())
     return weights, cfg
+
+
+def _read_json(path: Path, text: str | bytes) -> dict:
+    try:
+        value = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    if not isinstance(value, dict):
+        raise ValueError(
+            f"{path}: a checkpoint config must be a JSON object, got {type(value).__name__}"
+        )
+    return value
 
 
 def load_checkpoint(
     path: str | os.PathLike, device: str | torch.device = "cpu"
 ) -> tuple[dict[str, torch.Tensor], dict]:
-    """Read the checkpoint named `path`: (tensors on `device`, config dict)."""
-    from safetensors.torch import load_file
+    """Read the checkpoint named `path`: (tensors on `device`, config dict).
+
+    Raises FileNotFoundError when the weights file (or, for a checkpoint without an embedded
+    config, the JSON) is missing, and ValueError naming the file when a file is truncated or
+    is not safetensors / JSON, or when a floating tensor holds NaN or inf.
+    """
+    from safetensors import safe_open
 
     weights, cfg = checkpoint_paths(path)
-    missing = [str(p) for p in (weights, cfg) if not p.is_file()]
-    if missing:
+    if not weights.is_file():
+        missing = [str(p) for p in (weights, cfg) if not p.is_file()]
         raise FileNotFoundError(f"checkpoint {path} is incomplete; missing: {', '.join(missing)}")
-    return load_file(str(weights), device=str(device)), json.loads(cfg.read_text())
+    try:
+        with safe_open(str(weights), framework="pt", device=str(device)) as f:
+            embedded = (f.metadata() or {}).get(_CONFIG_KEY)
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
+    except Exception as err:  # SafetensorError, OSError, ...: all say "this file is bad"
+        raise ValueError(f"{weights}: not a readable safetensors file ({err})") from err
+    for name, value in tensors.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{weights}: tensor {name!r} holds NaN or inf")
+    if embedded is None:
+        if not cfg.is_file():
+            raise FileNotFoundError(f"checkpoint {path} is incomplete; missing: {cfg}")
+        return tensors, _read_json(cfg, cfg.read_bytes())
+    config = _read_json(weights, embedded)
+    if cfg.is_file():
+        try:
+            beside = json.loads(cfg.read_bytes())
+        except (ValueError, UnicodeDecodeError):
+            beside = None
+        if beside != config:
+            warnings.warn(
+                f"{cfg} differs from the config stored inside {weights} (an "
+                "interrupted save or a hand edit); using the one inside the weights",
+                stacklevel=2,
+            )
+    return tensors, config
 
 
 def load_state_dict_strict(module: nn.Module, tensors: dict[str, torch.Tensor]) -> None:

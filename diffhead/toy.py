@@ -3,7 +3,7 @@
 Target: whatever the condition, the action is +a or -a with probability 1/2. A regression head
 trained with MSE must predict the mean (0: a command that no demonstration ever gave); a
 diffusion head samples both modes. `run_toy` trains both kinds, counts where 2000 samples land
-and saves a histogram (`make demo` runs it until the servo job exists).
+and saves a histogram (`diffhead toy`).
 """
 
 from __future__ import annotations
@@ -121,12 +121,20 @@ def _run_toy(out_dir: Path, seconds: float, seed: int) -> dict:
     torch.manual_seed(seed)
     d = len(MODE)
     plan = [
-        ("flow", DiffusionHead(COND_DIM, d, objective="flow", width=128, depth=2), 0.4,
-         {"euler-4": {}, "euler-20": {"steps": 20}}),
-        ("ddpm", DiffusionHead(COND_DIM, d, objective="ddpm", width=128, depth=2), 0.4,
-         {"ddim-10": {}, "ddpm-100": {"sampler": "ddpm"}}),
+        (
+            "flow",
+            DiffusionHead(COND_DIM, d, objective="flow", width=128, depth=2),
+            0.4,
+            {"euler-4": {}, "euler-20": {"steps": 20}},
+        ),
+        (
+            "ddpm",
+            DiffusionHead(COND_DIM, d, objective="ddpm", width=128, depth=2),
+            0.4,
+            {"ddim-10": {}, "ddpm-100": {"sampler": "ddpm"}},
+        ),
         ("regression", RegressionHead(COND_DIM, d, width=128, depth=2), 0.2, {"mse": {}}),
-    ]  # fmt: skip
+    ]
     gen = torch.Generator().manual_seed(seed + 1)
     cond, _ = bimodal_batch(2000, gen)
     results: dict = {}

@@ -49,8 +49,10 @@ def main() -> None:
         move(twist)
         if step % 20 == 0 or step == args.steps - 1:
             te, re = pose_errors(T_wc, T_goal)
-            print(f"step {step:3d}  twist {np.round(twist, 4)}  TE {1e3 * te:7.2f} mm  "
-                  f"RE {re:6.3f} deg")
+            print(
+                f"step {step:3d}  twist {np.round(twist, 4)}  TE {1e3 * te:7.2f} mm  "
+                f"RE {re:6.3f} deg"
+            )
     scene.close()
 
 

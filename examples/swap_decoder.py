@@ -31,8 +31,9 @@ class CornerServoNet(nn.Module):
 
     def __init__(self, hidden: int = 256) -> None:
         super().__init__()
-        self.backbone = nn.Sequential(nn.Linear(24, hidden), nn.Mish(),
-                                      nn.Linear(hidden, hidden), nn.Mish())
+        self.backbone = nn.Sequential(
+            nn.Linear(24, hidden), nn.Mish(), nn.Linear(hidden, hidden), nn.Mish()
+        )
         self.decoder = nn.Sequential(nn.Linear(hidden, hidden), nn.Mish(), nn.Linear(hidden, 6))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -40,10 +41,13 @@ class CornerServoNet(nn.Module):
 
 
 def corner_input(obs: ServoObs) -> torch.Tensor:
-    cur, des = obs.current[:, -1].reshape(len(obs.desired), -1), obs.desired.reshape(
-        len(obs.desired), -1)
-    return torch.as_tensor(np.concatenate([cur, des, 10 * (cur - des)], axis=1),
-                           dtype=torch.float32)
+    cur, des = (
+        obs.current[:, -1].reshape(len(obs.desired), -1),
+        obs.desired.reshape(len(obs.desired), -1),
+    )
+    return torch.as_tensor(
+        np.concatenate([cur, des, 10 * (cur - des)], axis=1), dtype=torch.float32
+    )
 
 
 class NetPolicy:
@@ -78,7 +82,7 @@ def train(net: nn.Module, loss_fn, seconds: float, seed: int, envs: int = 64) ->
     while (elapsed := time.perf_counter() - start) < seconds:
         x, y = corner_input(obs), env.expert()
         xs.append(x), ys.append(torch.as_tensor(y, dtype=torch.float32))
-        xs, ys = xs[-100_000 // envs:], ys[-100_000 // envs:]
+        xs, ys = xs[-100_000 // envs :], ys[-100_000 // envs :]
         frames += envs
         twist = y
         if elapsed > 0.2 * seconds:
@@ -119,12 +123,16 @@ def main() -> None:
         return net.decoder.loss(net.backbone(x), y)
 
     seconds = 60 * args.minutes
-    for name, net, loss_fn in (("regression", regression, mse),
-                               ("retrofitted", diffusion, diffusion_loss)):  # fmt: skip
+    for name, net, loss_fn in (
+        ("regression", regression, mse),
+        ("retrofitted", diffusion, diffusion_loss),
+    ):
         frames = train(net, loss_fn, seconds, args.seed)
         report = evaluate(NetPolicy(net), "A", trials=args.trials, seed=0, progress=False)
-        print(f"\n== {name} decoder ({type(net.decoder).__name__}), {frames} frames in "
-              f"{args.minutes:g} min\n{report}")
+        print(
+            f"\n== {name} decoder ({type(net.decoder).__name__}), {frames} frames in "
+            f"{args.minutes:g} min\n{report}"
+        )
 
 
 if __name__ == "__main__":

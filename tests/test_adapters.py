@@ -21,8 +21,13 @@ def _obs(b: int = 3, n_obs: int = 1, seed: int = 0) -> ServoObs:
     return env.reset()
 
 
-def _policy(head: str = "diffusion", horizon: int = 4, n_act: int | None = None,
-            with_pose: bool = False, seed: int = 0) -> ServoPolicy:  # fmt: skip
+def _policy(
+    head: str = "diffusion",
+    horizon: int = 4,
+    n_act: int | None = None,
+    with_pose: bool = False,
+    seed: int = 0,
+) -> ServoPolicy:
     torch.manual_seed(seed)
     enc = CornerEncoder(with_pose=with_pose)
     if head == "diffusion":
@@ -104,10 +109,14 @@ def test_corner_encoder_with_pose_appends_translation_and_two_rotation_columns()
 
 @pytest.mark.parametrize(
     ("key", "shape", "match"),
-    [("current", (2, 1, 5, 2), "current"), ("current", (2, 2, 4, 2), "current"),
-     ("current", (2, 4, 2), "current"), ("desired", (2, 4, 3), "desired"),
-     ("desired", (3, 4, 2), "desired")],
-)  # fmt: skip
+    [
+        ("current", (2, 1, 5, 2), "current"),
+        ("current", (2, 2, 4, 2), "current"),
+        ("current", (2, 4, 2), "current"),
+        ("desired", (2, 4, 3), "desired"),
+        ("desired", (3, 4, 2), "desired"),
+    ],
+)
 def test_corner_encoder_bad_shapes_say_what_was_expected(key, shape, match):
     obs = {"current": torch.zeros(2, 1, 4, 2), "desired": torch.zeros(2, 4, 2)}
     obs[key] = torch.zeros(shape)
@@ -131,8 +140,10 @@ def test_decoders_shapes_and_loss_gradients():
     torch.manual_seed(0)
     feature = torch.randn(5, 16)
     target = torch.randn(5, 3, 6) * 0.3
-    for dec in (DiffusionDecoder(DiffusionHead(16, horizon=3, width=32, depth=1)),
-                RegressionDecoder(RegressionHead(16, horizon=3, width=32, depth=1))):  # fmt: skip
+    for dec in (
+        DiffusionDecoder(DiffusionHead(16, horizon=3, width=32, depth=1)),
+        RegressionDecoder(RegressionHead(16, horizon=3, width=32, depth=1)),
+    ):
         assert dec.in_features == 16 and dec.horizon == 3
         chunk = dec(feature)
         assert chunk.shape == (5, 3, 6) and torch.isfinite(chunk).all()
@@ -175,11 +186,13 @@ def test_policy_default_n_act_is_half_the_horizon_and_checks_widths():
 
 @pytest.mark.parametrize(
     ("field", "value", "match"),
-    [("desired", np.zeros((3, 5, 2)), "desired"),
-     ("valid", np.ones((2, 4), dtype=bool), "valid"),
-     ("current", np.zeros((3, 4, 2)), "current"),
-     ("pose", np.zeros((3, 3, 3)), "pose")],
-)  # fmt: skip
+    [
+        ("desired", np.zeros((3, 5, 2)), "desired"),
+        ("valid", np.ones((2, 4), dtype=bool), "valid"),
+        ("current", np.zeros((3, 4, 2)), "current"),
+        ("pose", np.zeros((3, 3, 3)), "pose"),
+    ],
+)
 def test_act_rejects_a_wrong_shape(field, value, match):
     obs = _obs(3)
     setattr(obs, field, value)

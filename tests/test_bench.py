@@ -31,7 +31,7 @@ def test_evaluate_expert_succeeds_and_reports(tmp_path):
     assert r.feature_losses == 0 and r.te_mean < 1e-3 and r.re_mean < 0.1
     assert 10 < r.steps_to_converge < 150 and r.smoothness_mean < 1e-3
     assert r.config["policy"].startswith("Expert(") and r.config["sampling"] == "A"
-    assert r.config["trials"] == 6 and r.config["render"] is False
+    assert r.config["trials"] == 6 and r.config["observation"] == {"name": "exact"}
     text = str(r)
     assert "SR primary" in text and "100.0 %" in text
     d = json.loads(json.dumps(r.to_dict()))
@@ -95,10 +95,15 @@ def test_evaluate_rejects_bad_policy_output():
 
 
 def test_success_criteria_and_summary_figures():
-    r = Report(config={}, te=[0.0005, 0.004, 0.03, 0.2, 0.0001],
-               re=[0.2, 0.8, 2.0, 1.0, 0.1], feature_loss=[False, False, False, False, True],
-               steps=[10, 10, 10, 10, 3], converge_step=[4, 6, None, None, None],
-               smoothness=[0.0] * 5)
+    r = Report(
+        config={},
+        te=[0.0005, 0.004, 0.03, 0.2, 0.0001],
+        re=[0.2, 0.8, 2.0, 1.0, 0.1],
+        feature_loss=[False, False, False, False, True],
+        steps=[10, 10, 10, 10, 3],
+        converge_step=[4, 6, None, None, None],
+        smoothness=[0.0] * 5,
+    )
     assert r.sr == pytest.approx(0.4) and r.sr_paper == pytest.approx(0.6)
     assert r.sr_strict == pytest.approx(0.2) and r.feature_losses == 1
     assert r.te_mean == pytest.approx(0.00225) and r.re_mean == pytest.approx(0.5)
@@ -120,10 +125,18 @@ def test_converge_step_and_smoothness_helpers():
 def test_evaluate_rendered_uses_detections():
     pytest.importorskip("pybullet")
     pytest.importorskip("cv2")
-    r = evaluate(make_controller("ibvs-current"), "A", trials=1, seed=0, render=True,
-                 max_steps=15, progress=False)
-    ana = evaluate(make_controller("ibvs-current"), "A", trials=1, seed=0, max_steps=15,
-                   progress=False)
-    assert r.config["render"] is True
+    r = evaluate(
+        make_controller("ibvs-current"),
+        "A",
+        trials=1,
+        seed=0,
+        observation="rendered",
+        max_steps=15,
+        progress=False,
+    )
+    ana = evaluate(
+        make_controller("ibvs-current"), "A", trials=1, seed=0, max_steps=15, progress=False
+    )
+    assert r.config["observation"]["name"] == "rendered:apriltag"
     assert r.te != ana.te  # detected corners differ from the exact projection ...
     np.testing.assert_allclose(r.te, ana.te, atol=0.02)  # ... by sub-pixel amounts

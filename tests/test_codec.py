@@ -151,3 +151,13 @@ def test_bad_inputs_say_what_was_expected():
         codec.encode([0.0] * 6)
     with pytest.raises(ValueError, match="unknown VelocityCodec keys"):
         VelocityCodec.from_dict({"m_min": 1e-4, "scale": 2})
+
+
+def test_decode_tensor_is_decode_without_the_checks_and_bounds_are_built_once():
+    codec = VelocityCodec()
+    a = torch.rand(5, 3, 8, generator=torch.Generator().manual_seed(0)) * 2.4 - 1.2
+    a[0, 0, 6:] = -1.0  # stop codes
+    a[1, 0, :3] = 0.0  # a zero direction part
+    assert torch.equal(codec.decode_tensor(a), codec.decode(a))
+    assert codec._bounds(a) is codec._bounds(a.clone())  # cached per dtype and device
+    assert codec._bounds(a.double())[0].dtype == torch.float64

@@ -36,8 +36,9 @@ def test_masked_points_drop_out_and_degenerate_sets_fall_back_to_pinv():
     P, P_star = _points(rng, N=6), _points(rng, N=6)
     valid = np.ones((5, 6), dtype=bool)
     valid[:, 4:] = False
-    np.testing.assert_allclose(pbvs_points(P, P_star, 1.0, valid),
-                               pbvs_points(P[:, :4], P_star[:, :4], 1.0), atol=1e-10)
+    np.testing.assert_allclose(
+        pbvs_points(P, P_star, 1.0, valid), pbvs_points(P[:, :4], P_star[:, :4], 1.0), atol=1e-10
+    )
     valid[0] = False  # nothing valid: the minimum-norm answer is zero
     out = pbvs_points(P, P_star, 1.0, valid)
     np.testing.assert_allclose(out[0], 0.0)
@@ -110,21 +111,35 @@ def test_expert_laws_drive_points_to_the_goal(law):
 def test_hybrid_with_zero_image_weight_is_the_paper_law():
     rng = np.random.default_rng(5)
     P, P_star = _points(rng), _points(rng)
-    np.testing.assert_allclose(hybrid_points(P, P_star, 2.0, 0.0), pbvs_points(P, P_star, 2.0),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        hybrid_points(P, P_star, 2.0, 0.0), pbvs_points(P, P_star, 2.0), atol=1e-12
+    )
 
 
 def _obs(rng, B=3):
     P, P_star = _points(rng, B), _points(rng, B)
-    return ServoObs(current=(P[..., :2] / P[..., 2:])[:, None], desired=P_star[..., :2]
-                    / P_star[..., 2:], valid=np.ones((B, 4), bool), points=P, points_star=P_star,
-                    pose=se3_exp(rng.normal(size=(B, 6)))).validate()
+    return ServoObs(
+        current=(P[..., :2] / P[..., 2:])[:, None],
+        desired=P_star[..., :2] / P_star[..., 2:],
+        valid=np.ones((B, 4), bool),
+        points=P,
+        points_star=P_star,
+        pose=se3_exp(rng.normal(size=(B, 6))),
+    ).validate()
 
 
 def test_every_named_controller_acts():
     obs = _obs(np.random.default_rng(6))
-    assert set(CONTROLLERS) == {"expert", "expert-paper", "pbvs", "ibvs-current", "ibvs-desired",
-                                "ibvs-mean"}
+    assert set(CONTROLLERS) == {
+        "expert",
+        "expert-paper",
+        "pbvs",
+        "ibvs-current",
+        "ibvs-desired",
+        "ibvs-mean",
+        "pnp-pbvs",
+        "pnp-hybrid",
+    }
     for name in CONTROLLERS:
         c = make_controller(name)
         c.reset()
@@ -137,10 +152,13 @@ def test_every_named_controller_acts():
 def test_ibvs_mean_is_between_current_and_desired_interaction():
     obs = _obs(np.random.default_rng(7))
     x, xs = obs.current[:, -1], obs.desired
-    L = 0.5 * (image_point_interaction(x, obs.points[..., 2])
-               + image_point_interaction(xs, obs.points_star[..., 2]))
-    expected = -2.0 * np.einsum("bij,bj->bi", np.linalg.pinv(L.reshape(3, -1, 6)),
-                                (x - xs).reshape(3, -1))
+    L = 0.5 * (
+        image_point_interaction(x, obs.points[..., 2])
+        + image_point_interaction(xs, obs.points_star[..., 2])
+    )
+    expected = -2.0 * np.einsum(
+        "bij,bj->bi", np.linalg.pinv(L.reshape(3, -1, 6)), (x - xs).reshape(3, -1)
+    )
     np.testing.assert_allclose(IBVS("mean").act(obs), expected, atol=1e-10)
 
 

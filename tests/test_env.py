@@ -22,8 +22,9 @@ def test_observation_is_the_projection_of_the_true_state():
     x = cam.normalize(cam.project(corners, env.T_wc))
     np.testing.assert_allclose(obs.current[:, -1], x, atol=1e-12)
     np.testing.assert_allclose(obs.current[:, 0], x, atol=1e-12)  # history starts filled
-    np.testing.assert_allclose(obs.desired, cam.normalize(cam.project(corners, env.T_wd)),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        obs.desired, cam.normalize(cam.project(corners, env.T_wd)), atol=1e-12
+    )
     np.testing.assert_allclose(obs.points[..., :2] / obs.points[..., 2:], x, atol=1e-12)
     np.testing.assert_allclose(obs.pose, se3_inv(env.T_wd) @ env.T_wc, atol=1e-12)
 
@@ -91,16 +92,34 @@ def test_reset_seed_and_episodes_reproduce_pairs():
     np.testing.assert_array_equal(c.T_wd, a.T_wc)
 
 
-def test_pixel_noise_is_seeded_gaussian_and_observe_draws_none():
-    env, obs = _env(B=64, pixel_noise=2.0)
+def test_gaussian_observation_is_seeded_and_observe_draws_none():
+    env, obs = _env(B=64, observation="gaussian:2:0")
     clean = env.camera.normalize(env.camera.project(env.board.corners, env.T_wc))
     err_px = (obs.current[:, -1] - clean) * env.camera.fx
     assert 1.7 < err_px.std() < 2.3 and abs(err_px.mean()) < 0.3
     np.testing.assert_array_equal(env.observe().current, obs.current)
-    _, again = _env(B=64, pixel_noise=2.0)
+    _, again = _env(B=64, observation="gaussian:2:0")
     np.testing.assert_array_equal(again.current, obs.current)
-    np.testing.assert_allclose(obs.desired, env.camera.normalize(
-        env.camera.project(env.board.corners, env.T_wd)), atol=1e-12)  # the goal is noise-free
+    np.testing.assert_allclose(
+        obs.desired,
+        env.camera.normalize(env.camera.project(env.board.corners, env.T_wd)),
+        atol=1e-12,
+    )  # goal std 0: exact
+
+
+def test_gaussian_observation_perturbs_the_goal_by_default():
+    env, obs = _env(B=64, observation="gaussian:2")
+    clean = env.camera.normalize(env.camera.project(env.board.corners, env.T_wd))
+    err_px = (obs.desired - clean) * env.camera.fx
+    assert 1.7 < err_px.std() < 2.3
+
+
+def test_deprecated_pixel_noise_maps_to_the_gaussian_model():
+    with pytest.warns(DeprecationWarning, match="observation="):
+        env = ServoEnv(2, "A", pixel_noise=0.5, seed=0)
+    assert env.observation.spec == "gaussian:0.5"
+    with pytest.raises(ValueError, match="observation= alone"):
+        ServoEnv(2, "A", pixel_noise=0.5, observation="detector")
 
 
 def test_expert_chunk_is_the_expert_rolled_forward():
@@ -132,8 +151,11 @@ def test_multi_tag_board_has_sixteen_points():
 def test_bad_input_raises_and_leaves_state_untouched():
     env, obs = _env()
     T = env.T_wc
-    for bad, match in [(np.full((4, 6), np.nan), "NaN"), (np.zeros((4, 5)), r"\(4, 6\)"),
-                       (np.zeros((3, 6)), r"\(4, 6\)")]:
+    for bad, match in [
+        (np.full((4, 6), np.nan), "NaN"),
+        (np.zeros((4, 5)), r"\(4, 6\)"),
+        (np.zeros((3, 6)), r"\(4, 6\)"),
+    ]:
         bad = np.array(bad)
         if bad.shape == (4, 6):
             bad[1:] = 0.0
@@ -156,16 +178,18 @@ def test_bad_input_raises_and_leaves_state_untouched():
 
 
 def test_import_sim_does_not_import_pybullet_or_cv2():
-    code = ("import sys, diffhead.sim, diffhead.control, diffhead.bench; "
-            "assert 'pybullet' not in sys.modules and 'cv2' not in sys.modules; "
-            "assert 'matplotlib' not in sys.modules")
+    code = (
+        "import sys, diffhead.sim, diffhead.control, diffhead.bench; "
+        "assert 'pybullet' not in sys.modules and 'cv2' not in sys.modules; "
+        "assert 'matplotlib' not in sys.modules"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_rendered_mode_observes_detected_corners():
     pytest.importorskip("pybullet")
     pytest.importorskip("cv2")
-    env = ServoEnv(2, "A", render=True, seed=0)
+    env = ServoEnv(2, "A", observation="rendered", seed=0)
     obs = env.reset()
     cam = env.camera
     assert obs.valid.all()
@@ -173,8 +197,9 @@ def test_rendered_mode_observes_detected_corners():
     truth = cam.project(env.board.corners, env.T_wc)
     err = np.linalg.norm(px - truth, axis=-1)
     assert 0.0 < err.max() < 1.5  # detected (not projected), and close to the truth
-    d_err = np.linalg.norm(cam.to_pixels(obs.desired) - cam.project(env.board.corners, env.T_wd),
-                           axis=-1)
+    d_err = np.linalg.norm(
+        cam.to_pixels(obs.desired) - cam.project(env.board.corners, env.T_wd), axis=-1
+    )
     assert 0.0 < d_err.max() < 1.5
     # turn env 0 away from the board: undetected frames, then a feature loss
     xi = np.zeros((2, 6))

@@ -10,8 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from diffhead.adapters import DiffusionDecoder, ServoPolicy, obs_to_tensors
-from diffhead.backbones.graphvs import GraphVS, GraphVSDecoder, graphdiffvs, graphvs_policy
+from diffhead.adapters import (
+    DiffusionDecoder,
+    ServoPolicy,
+    graphdiffvs,
+    graphvs_policy,
+    obs_to_tensors,
+)
+from diffhead.backbones.graphvs import GraphVS, GraphVSDecoder
 from diffhead.bench.compare import PAPER_TABLE3, compare, format_table
 from diffhead.control import PBVS, Expert, pbvs_pose
 from diffhead.sim import BOARD_PRESETS, ServoEnv
@@ -101,9 +107,21 @@ def test_graphdiffvs_samples_deterministically_in_two_steps_by_default():
 
 
 def _cfg(**kw) -> SequenceConfig:
-    base = dict(backbone="graphdiffvs", frames=24, sampling=("A",), num_envs=3, tbptt=2,
-                hidden=16, width=16, depth=1, warmup=1, eval_every=12, eval_trials=2,
-                log_every=6, checkpoint_every=6)  # fmt: skip
+    base = dict(
+        backbone="graphdiffvs",
+        frames=24,
+        sampling=("A",),
+        num_envs=3,
+        tbptt=2,
+        hidden=16,
+        width=16,
+        depth=1,
+        warmup=1,
+        eval_every=12,
+        eval_trials=2,
+        log_every=6,
+        checkpoint_every=6,
+    )
     return SequenceConfig(**{**base, **kw})
 
 
@@ -183,10 +201,11 @@ def test_sequence_config_names_the_valid_choices():
 
 
 def test_compare_prints_table3_beside_the_paper():
-    result = compare({"graphvs": PBVS(), "graphdiffvs": Expert()}, ["A"], trials=3,
-                     progress=False)  # fmt: skip
-    assert [(r["method"], r["set"]) for r in result["rows"]] == [("graphvs", "A"),
-                                                                 ("graphdiffvs", "A")]
+    result = compare({"graphvs": PBVS(), "graphdiffvs": Expert()}, ["A"], trials=3, progress=False)
+    assert [(r["method"], r["set"]) for r in result["rows"]] == [
+        ("graphvs", "A"),
+        ("graphdiffvs", "A"),
+    ]
     assert result["rows"][0]["paper"] == PAPER_TABLE3["graphvs"]["A"]
     assert result["rows"][0]["smoothness"] >= 0
     result["rows"][1].update(sr=0.0, te_cm=None, re_deg=None)  # a method with no success

@@ -44,10 +44,14 @@ def test_cluster_attention_matches_pyg_point_transformer():
     pyg = pytest.importorskip("torch_geometric.nn")
     torch.manual_seed(0)
     ours = ClusterAttention(16, 4)
-    ref = pyg.PointTransformerConv(16, 16, pos_nn=ours.pos_nn, attn_nn=ours.attn_nn,
-                                   add_self_loops=False)
+    ref = pyg.PointTransformerConv(
+        16, 16, pos_nn=ours.pos_nn, attn_nn=ours.attn_nn, add_self_loops=False
+    )
     ref.lin.weight, ref.lin_src.weight, ref.lin_dst.weight = (
-        ours.lin.weight, ours.lin_src.weight, ours.lin_dst.weight)
+        ours.lin.weight,
+        ours.lin_src.weight,
+        ours.lin_dst.weight,
+    )
     xs, xd, ps, pd = torch.randn(9, 16), torch.randn(4, 16), torch.randn(9, 4), torch.randn(4, 4)
     edges = torch.tensor([[0, 1, 2, 3, 4, 5, 6, 7, 8], [0, 0, 0, 1, 1, 2, 2, 2, 2]])  # 3 empty
     want = ref((xs, xd), (ps, pd), edges)
@@ -185,8 +189,9 @@ def test_decoder_loss_decreases_and_twist_has_the_norm_transform():
     assert loss.item() < 0.7 * first
     direction, logit = dec.raw(feature)
     want_norm = 1 + torch.nn.functional.elu(logit)
-    torch.testing.assert_close(dec(feature).norm(dim=-1, keepdim=True), want_norm, rtol=1e-5,
-                               atol=1e-5)
+    torch.testing.assert_close(
+        dec(feature).norm(dim=-1, keepdim=True), want_norm, rtol=1e-5, atol=1e-5
+    )
 
 
 def test_graphvs_runs_without_torch_geometric():

@@ -1,9 +1,11 @@
-"""DiffusionHead / RegressionHead: interface, fast sampling path, config and input checks."""
+"""DiffusionHead / RegressionHead: interface, fast sampling path, sampler table, shortcut
+objective, config and input checks."""
 
 import pytest
 import torch
 
 from diffhead import DiffusionHead, HeadConfig, RegressionHead, build_head
+from diffhead.samplers import SAMPLERS, SHORTCUT_LEVELS, samplers_of
 
 TINY = {"width": 32, "depth": 2}
 
@@ -14,6 +16,7 @@ def heads():
         DiffusionHead(5, 3, 2, objective="flow", **TINY),
         DiffusionHead(5, 3, 2, objective="ddpm", **TINY),
         DiffusionHead(5, 3, 2, objective="ddpm", sampler="ddpm", **TINY),
+        DiffusionHead(5, 3, 2, objective="shortcut", **TINY),
         RegressionHead(5, 3, 2, **TINY),
     ]
 
@@ -49,7 +52,7 @@ def test_fast_sampling_step_equals_the_denoiser_forward():
 
 def test_sampling_is_reproducible_from_a_generator_or_the_global_seed():
     torch.manual_seed(0)
-    for objective in ("flow", "ddpm"):
+    for objective in ("flow", "ddpm", "shortcut"):
         head = DiffusionHead(4, objective=objective, **TINY)
         cond = torch.randn(3, 4)
         gen = lambda: torch.Generator().manual_seed(11)  # noqa: E731
@@ -111,7 +114,7 @@ def test_defaults_match_the_documented_ones():
 
 
 def test_config_validation_names_the_valid_choices():
-    with pytest.raises(ValueError, match="valid: flow, ddpm, regression"):
+    with pytest.raises(ValueError, match="valid: flow, ddpm, shortcut, regression"):
         HeadConfig(4, objective="diffusion")
     with pytest.raises(ValueError, match="valid: euler"):
         HeadConfig(4, objective="flow", sampler="ddim")
@@ -144,7 +147,7 @@ def test_config_round_trip_and_build_head():
         build_head({"cond_dim": 4})
 
 
-@pytest.mark.parametrize("head", heads()[::3], ids=["diffusion", "regression"])
+@pytest.mark.parametrize("head", heads()[::4], ids=["diffusion", "regression"])
 def test_bad_inputs_say_what_was_expected_and_what_came(head):
     with pytest.raises(ValueError, match=r"cond must have shape \(B, 5\), got \(2, 4\)"):
         head.sample(torch.zeros(2, 4))
@@ -160,3 +163,102 @@ def test_bad_inputs_say_what_was_expected_and_what_came(head):
         head.loss(torch.zeros(2, 5), torch.zeros(2, 3))
     with pytest.raises(ValueError, match="action must be finite"):
         head.loss(torch.zeros(2, 5), torch.full((2, 2, 3), float("nan")))
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLERS))
+def test_every_sampler_in_the_table_configures_and_runs_a_head(name):
+    entry = SAMPLERS[name]
+    config = HeadConfig(4, objective=entry.objective, sampler=name, width=16, depth=1)
+    assert config.steps == entry.default_steps(config.num_train_steps)
+    assert name in samplers_of(entry.objective)
+    head = build_head(config)
+    out = head.sample(torch.randn(3, 4), generator=torch.Generator().manual_seed(0))
+    assert out.shape == (3, 1, 8) and out.abs().max() <= 1
+    assert head.resolve() == (name, config.steps, 1.0)
+
+
+def test_each_objectives_default_sampler_is_its_first_table_entry():
+    for objective in ("flow", "ddpm", "shortcut"):
+        assert HeadConfig(4, objective=objective).sampler == samplers_of(objective)[0]
+    assert samplers_of("flow") == ("euler",) and samplers_of("ddpm") == ("ddim", "ddpm")
+    assert samplers_of("regression") == ()
+
+
+def test_shortcut_takes_powers_of_two_steps_only():
+    torch.manual_seed(0)
+    head = DiffusionHead(4, objective="shortcut", **TINY)
+    assert head.config.sampler == "shortcut" and head.config.prediction == "data"
+    cond = torch.randn(2, 4)
+    for steps in (1, 2, 4, 2**SHORTCUT_LEVELS):
+        assert head.sample(cond, steps=steps).shape == (2, 1, 8)
+    for bad in (3, 6, 2 ** (SHORTCUT_LEVELS + 1)):
+        with pytest.raises(ValueError, match="shortcut steps must be a power of two; valid: 1, 2"):
+            head.sample(cond, steps=bad)
+    with pytest.raises(ValueError, match="power of two"):
+        HeadConfig(4, objective="shortcut", steps=3)
+    with pytest.raises(ValueError, match="valid: shortcut"):
+        HeadConfig(4, objective="shortcut", sampler="euler")
+
+
+def test_only_a_shortcut_denoiser_embeds_the_step_size():
+    flow = DiffusionHead(4, objective="flow", **TINY)
+    shortcut = DiffusionHead(4, objective="shortcut", **TINY)
+    assert flow.denoiser.step_mlp is None  # flow checkpoints keep their exact state dict keys
+    extra = set(shortcut.state_dict()) - set(flow.state_dict())
+    assert extra and all(k.startswith("denoiser.step_mlp.") for k in extra)
+    a, t, cond = torch.randn(3, 8), torch.rand(3), torch.randn(3, 4)
+    with pytest.raises(ValueError, match="step size d is given exactly when"):
+        shortcut.denoiser(a, t, cond)
+    with pytest.raises(ValueError, match="step size d is given exactly when"):
+        flow.denoiser(a, t, cond, torch.zeros(3))
+    d0, d1 = shortcut.denoiser(a, t, cond, torch.zeros(3)), shortcut.denoiser(a, t, cond, t)
+    assert not torch.allclose(d0, d1)  # the step size changes the prediction
+
+
+def test_shortcut_sampler_is_euler_with_the_step_size_told():
+    """n shortcut steps = n Euler steps of the velocity (x_hat - z) / (1 - t) with d = 1 / n."""
+    torch.manual_seed(0)
+    head = DiffusionHead(4, objective="shortcut", **TINY)
+    cond, z0 = torch.randn(5, 4), torch.randn(5, 8)
+    for n in (1, 2, 4):
+        z = z0.clone()
+        with torch.no_grad():
+            for i in range(n):
+                t = torch.full((5,), i / n)
+                x_hat = head.denoiser(z, t, cond, torch.full((5,), 1 / n))
+                z = z + (x_hat - z) / (1 - i / n) / n
+        got = head.denoise(cond, z0.clone(), "shortcut", n)
+        assert torch.allclose(got, z.clamp(-1, 1).view(5, 1, 8), atol=1e-5)
+
+
+def test_shortcut_loss_trains_and_is_reproducible_from_a_generator():
+    torch.manual_seed(0)
+    head = DiffusionHead(3, 2, 2, objective="shortcut", **TINY)
+    cond, action = torch.randn(64, 3), torch.rand(64, 2, 2) * 2 - 1
+    g = lambda: torch.Generator().manual_seed(4)  # noqa: E731
+    assert torch.equal(
+        head.loss(cond, action, generator=g()), head.loss(cond, action, generator=g())
+    )
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    first = head.loss(cond, action, generator=g()).item()
+    for _ in range(60):
+        loss = head.loss(cond, action, generator=g())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert head.loss(cond, action, generator=g()).item() < 0.5 * first
+    assert all(p.grad is not None for p in head.denoiser.step_mlp.parameters())
+
+
+def test_ddpm_can_predict_the_clean_action_and_old_configs_stay_epsilon():
+    assert HeadConfig(4, objective="ddpm").prediction is None  # epsilon, as shipped
+    head = DiffusionHead(4, objective="ddpm", prediction="data", **TINY)
+    cond = torch.randn(6, 4)
+    loss = head.loss(cond, torch.rand(6, 1, 8) * 2 - 1)
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    for sampler in ("ddim", "ddpm"):
+        assert head.sample(cond, sampler=sampler).abs().max() <= 1
+    with pytest.raises(ValueError, match="unknown ddpm prediction 'velocity'"):
+        HeadConfig(4, objective="ddpm", prediction="velocity")
+    with pytest.raises(ValueError, match="prediction applies to flow, shortcut and ddpm"):
+        HeadConfig(4, objective="regression", prediction="data")

@@ -18,12 +18,18 @@ def test_import_diffhead_leaves_optional_dependencies_unloaded():
     assert out.stdout.strip() == "", f"imported by `import diffhead`: {out.stdout.strip()}"
 
 
-@pytest.mark.parametrize(("module", "extra", "code"), [
-    ("cv2", "sim", "from diffhead.sim import TagBoard, TagDetector; TagDetector(TagBoard())"),
-    ("pybullet", "sim",
-     "from diffhead.sim import Camera, PyBulletScene, TagBoard; "
-     "PyBulletScene(TagBoard(), Camera())"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("module", "extra", "code"),
+    [
+        ("cv2", "sim", "from diffhead.sim import TagBoard, TagDetector; TagDetector(TagBoard())"),
+        (
+            "pybullet",
+            "sim",
+            "from diffhead.sim import Camera, PyBulletScene, TagBoard; "
+            "PyBulletScene(TagBoard(), Camera())",
+        ),
+    ],
+)
 def test_a_missing_extra_names_the_pip_install(module, extra, code):
     blocked = f"import sys; sys.modules[{module!r}] = None; {code}"
     res = subprocess.run([sys.executable, "-c", blocked], capture_output=True, text=True)

@@ -49,3 +49,35 @@ def test_a_frame_without_the_tag_is_marked_invalid(scene):
     assert not obs.valid.any() and np.all(np.isfinite(obs.current))
     with pytest.raises(ValueError, match="whole board"):
         observer.set_goal(scene.render(away))
+
+
+@pytest.mark.parametrize("shape", [(240, 320, 3), (960, 1280, 3), (480, 641), (480,)])
+def test_a_frame_of_another_size_than_the_camera_is_refused(scene, shape):
+    observer = ImageObserver(Camera(), TagBoard())
+    ep = episodes("A", 1, seed=4)
+    observer.set_goal(scene.render(ep.goal[0]))
+    with pytest.raises(ValueError, match="camera's intrinsics are for 640x480 px"):
+        observer.observe(np.zeros(shape, dtype=np.uint8))
+    with pytest.raises(ValueError, match="640x480"):
+        observer.set_goal(np.zeros(shape, dtype=np.uint8))
+
+
+def test_the_goal_can_be_averaged_over_frames(scene):
+    camera = Camera()
+    ep = episodes("A", 1, seed=4)
+    observer = ImageObserver(camera, TagBoard())
+    goal = scene.render(ep.goal[0])
+    rng = np.random.default_rng(0)
+    noisy = [
+        np.clip(goal + rng.normal(0, 20, goal.shape), 0, 255).astype(np.uint8) for _ in range(3)
+    ]
+    singles = []
+    for frame in noisy:
+        observer.set_goal(frame)
+        singles.append(observer.desired)
+    observer.set_goal(*noisy)
+    np.testing.assert_allclose(observer.desired, np.mean(singles, axis=0), atol=1e-12)
+    away = ep.start[0].copy()
+    away[:3, 3] += [5.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="goal frame 1 shows 0 of 4"):
+        observer.set_goal(goal, scene.render(away))

@@ -25,8 +25,21 @@ def test_editable_install_maps_backbones_and_adapters_into_diffhead():
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                    "--quiet", "-w", str(out), str(ROOT)], check=True)  # fmt: skip
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "--quiet",
+            "-w",
+            str(out),
+            str(ROOT),
+        ],
+        check=True,
+    )
     (path,) = out.glob("diffhead-*.whl")
     return path
 
@@ -35,20 +48,44 @@ def test_wheel_installs_no_generic_top_level_names(wheel):
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert tops == {"diffhead"}
-    for must in ("diffhead/backbones/corners.py", "diffhead/adapters/policy.py",
-                 "diffhead/sim/env.py", "diffhead/cli.py"):  # fmt: skip
+    for must in (
+        "diffhead/backbones/corners.py",
+        "diffhead/adapters/policy.py",
+        "diffhead/sim/env.py",
+        "diffhead/cli.py",
+    ):
         assert must in names
 
 
 def test_wheel_install_imports_from_the_installed_copy(wheel, tmp_path):
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--quiet",
-                    "--target", str(target), str(wheel)], check=True)  # fmt: skip
-    code = ("import diffhead, diffhead.backbones, diffhead.adapters, diffhead.sim; "
-            "from diffhead.adapters import ServoPolicy, retrofit; "
-            "print(diffhead.__file__, diffhead.backbones.__file__)")
-    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                         text=True, env={"PYTHONPATH": str(target)}, check=True)  # fmt: skip
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--no-deps",
+            "--quiet",
+            "--target",
+            str(target),
+            str(wheel),
+        ],
+        check=True,
+    )
+    code = (
+        "import diffhead, diffhead.backbones, diffhead.adapters, diffhead.sim; "
+        "from diffhead.adapters import ServoPolicy, retrofit; "
+        "print(diffhead.__file__, diffhead.backbones.__file__)"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(target)},
+        check=True,
+    )
     files = res.stdout.split()
     assert all(f.startswith(str(target)) for f in files), files
     assert diffhead.__version__ in wheel.name

@@ -12,7 +12,7 @@ pytest.importorskip("pybullet")
 cv2 = pytest.importorskip("cv2")
 
 from diffhead.sim import BOARD_PRESETS, SAMPLING_SETS, Camera, TagBoard  # noqa: E402
-from diffhead.sim.detect import TagDetector  # noqa: E402
+from diffhead.sim.detect import DEFAULT_REFINE, TagDetector  # noqa: E402
 from diffhead.sim.render import PyBulletScene, opencv_to_opengl, projection_matrix  # noqa: E402
 from diffhead.sim.texture import board_texture  # noqa: E402
 
@@ -51,7 +51,7 @@ def scene():
 
 def test_top_down_corner_order_matches_board_order(scene):
     T = _top_down(0.03, -0.02, 0.55)
-    uv, found = TagDetector(scene.board).detect(scene.render(T))
+    uv, found = TagDetector(scene.board, refine="subpix").detect(scene.render(T))
     assert found
     np.testing.assert_allclose(uv, scene.camera.project(scene.board.corners, T), atol=0.6)
 
@@ -60,7 +60,7 @@ def test_grid_board_corner_order_and_ids():
     board = TagBoard.grid(2, 2, first_id=10)
     with PyBulletScene(board, Camera()) as s:
         T = _top_down(0.01, 0.02, 0.7)
-        uv, found = TagDetector(board).detect(s.render(T))
+        uv, found = TagDetector(board, refine="subpix").detect(s.render(T))
     assert found and uv.shape == (16, 2)
     np.testing.assert_allclose(uv, s.camera.project(board.corners, T), atol=0.6)
 
@@ -80,8 +80,11 @@ def test_rasterizer_pixel_centres_match_camera_k(scene):
 
 
 def test_set_a_corner_error_against_analytic_projection(scene):
-    errors, found = _errors(scene, TagDetector(scene.board), _set_a_poses(30, Camera(),
-                                                                          scene.board, seed=0))
+    errors, found = _errors(
+        scene,
+        TagDetector(scene.board, refine="subpix"),
+        _set_a_poses(30, Camera(), scene.board, seed=0),
+    )
     assert found.all()
     err = np.linalg.norm(errors, axis=-1)
     assert np.median(err) <= 0.5 and err.max() <= 1.5
@@ -92,7 +95,9 @@ def test_small_camera_renders_and_detects():
     board = TagBoard()
     with PyBulletScene(board, SMALL) as s:
         assert s.render(_top_down()).shape == (240, 320, 3)
-        errors, found = _errors(s, TagDetector(board), _set_a_poses(10, SMALL, board, seed=1))
+        errors, found = _errors(
+            s, TagDetector(board, refine="subpix"), _set_a_poses(10, SMALL, board, seed=1)
+        )
     assert found.all()
     err = np.linalg.norm(errors, axis=-1)
     assert np.median(err) <= 0.5 and err.max() <= 1.5
@@ -102,7 +107,9 @@ def test_grid_board_set_a_poses_all_detected():
     """The grid2x2 preset's tags are 0.09 m: fewer pixels per tag, so aliasing costs more."""
     board = BOARD_PRESETS["grid2x2"]
     with PyBulletScene(board, Camera()) as s:
-        errors, found = _errors(s, TagDetector(board), _set_a_poses(8, Camera(), board, seed=2))
+        errors, found = _errors(
+            s, TagDetector(board, refine="subpix"), _set_a_poses(8, Camera(), board, seed=2)
+        )
     assert found.all()
     err = np.linalg.norm(errors, axis=-1)
     assert np.median(err) <= 0.6 and err.max() <= 1.5
@@ -110,7 +117,7 @@ def test_grid_board_set_a_poses_all_detected():
 
 def test_supersampling_reduces_corner_error():
     board, poses = TagBoard(), _set_a_poses(4, Camera(), TagBoard(), seed=3)
-    detector = TagDetector(board)
+    detector = TagDetector(board, refine="subpix")
     medians = []
     for k in (1, 2):
         with PyBulletScene(board, Camera(), supersample=k) as s:
@@ -122,7 +129,7 @@ def test_partly_visible_board_gives_valid_mask():
     board = TagBoard.grid(2, 2)
     with PyBulletScene(board, Camera()) as s:
         T = _top_down(0.3, 0.0, 0.6)  # the left column of tags is outside the image
-        uv, valid = TagDetector(board).detect_points(s.render(T))
+        uv, valid = TagDetector(board, refine="subpix").detect_points(s.render(T))
     inside = Camera().in_image(Camera().project(board.corners, T), margin=5).reshape(4, 4)
     assert valid.tolist() == np.repeat(inside.all(1), 4).tolist()
     assert 0 < valid.sum() < 16 and np.isnan(uv[~valid]).all() and np.isfinite(uv[valid]).all()
@@ -132,12 +139,42 @@ def test_ids_not_on_the_board_are_ignored():
     with PyBulletScene(TagBoard.grid(2, 2), Camera()) as s:
         T = _top_down(z=0.8)
         image = s.render(T)
-        uv, found = TagDetector(TagBoard(first_id=2)).detect(image)
+        uv, found = TagDetector(TagBoard(first_id=2), refine="subpix").detect(image)
         expected = s.camera.project(s.board.corners[8:12], T)  # tag id 2 of the 2x2 board
     assert found
     np.testing.assert_allclose(uv, expected, atol=0.6)
-    uv, found = TagDetector(TagBoard(first_id=5)).detect(image)
+    uv, found = TagDetector(TagBoard(first_id=5), refine="subpix").detect(image)
     assert not found and np.isnan(uv).all()
+
+
+def test_default_refinement_resolves_a_1mm_move_better_than_subpix(scene):
+    """The default is chosen by the pose it yields (benchmarks/detector_choice.py): PnP on the
+    goal view and on a view 1 mm away must see the move; its corners carry a constant offset
+    (the refinement's pixel convention), which cancels between the two views."""
+    from diffhead.control.pnp import board_poses
+
+    assert DEFAULT_REFINE == "apriltag"
+    camera, board = Camera(), scene.board
+    rng = np.random.default_rng(0)
+    move_error = {}
+    for refine in ("apriltag", "subpix"):
+        detector, errs = TagDetector(board, refine=refine), []
+        for T in _set_a_poses(6, camera, board, seed=5):
+            d = rng.normal(size=3)
+            T2 = T.copy()
+            T2[:3, 3] += T[:3, :3] @ (1e-3 * d / np.linalg.norm(d))
+            poses = []
+            for pose in (T, T2):
+                uv, ok = detector.detect_points(scene.render(pose))
+                poses.append(board_poses(camera.normalize(uv)[None], ok[None], board.corners)[0][0])
+            est = (poses[0] @ np.linalg.inv(poses[1]))[:3, 3]
+            errs.append(np.linalg.norm(est - (np.linalg.inv(T) @ T2)[:3, 3]))
+        move_error[refine] = np.median(errs)
+    assert move_error["apriltag"] < 0.5e-3 < move_error["subpix"]
+    errors, _ = _errors(scene, TagDetector(board), _set_a_poses(6, camera, board, seed=6))
+    offset = errors.reshape(-1, 2).mean(0)
+    assert np.all((0.3 < offset) & (offset < 0.6))  # the constant part
+    assert np.abs(errors - offset).max() < 0.5  # the rest is small
 
 
 def test_texture_layout_puts_opencv_markers_at_board_corners():
@@ -149,9 +186,10 @@ def test_texture_layout_puts_opencv_markers_at_board_corners():
     for tag_id, quad in zip(board.ids, uv, strict=True):
         (left, top), (right, bottom) = quad[0] * [w, 1], quad[2] * [w, 1]
         top, bottom = (1 - top) * h, (1 - bottom) * h  # v = 0 is the image's bottom row
-        tile = layout.image[round(top):round(bottom), round(left):round(right)]
+        tile = layout.image[round(top) : round(bottom), round(left) : round(right)]
         np.testing.assert_array_equal(
-            tile, cv2.aruco.generateImageMarker(dictionary, tag_id, 32, borderBits=1))
+            tile, cv2.aruco.generateImageMarker(dictionary, tag_id, 32, borderBits=1)
+        )
     assert layout.texels_per_metre == pytest.approx(32 / board.tag_size)
     assert layout.image[0].min() == 255 and layout.image[:, -1].min() == 255  # white border
 

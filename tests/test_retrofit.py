@@ -126,8 +126,10 @@ def test_retrofit_errors_name_the_attribute_and_the_objectives():
             retrofit(UserServoNet(), objective=objective)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("torch_geometric") is None,
-                    reason="GraphVS needs the graph extra (torch_geometric)")  # fmt: skip
+@pytest.mark.skipif(
+    importlib.util.find_spec("torch_geometric") is None,
+    reason="GraphVS needs the graph extra (torch_geometric)",
+)
 def test_retrofit_turns_graphvs_into_graphdiffvs():
     from diffhead.backbones import GraphVS
 

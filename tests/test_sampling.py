@@ -22,8 +22,9 @@ def test_sampled_poses_respect_ranges_and_see_every_corner(name):
     assert np.all(np.abs(p[:, :2]) <= s.l_xy)
     assert np.all((p[:, 2] >= s.h_min) & (p[:, 2] <= s.h_max))
     R = T[:, :3, :3]
-    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12
+    )
     # optical axis tilt from straight down: cos(tilt) = cos(roll) cos(pitch) >= cos(delta)^2
     cos_tilt = -R[:, 2, 2]
     assert np.all(cos_tilt >= np.cos(s.delta) ** 2 - 1e-12)

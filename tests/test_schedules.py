@@ -51,12 +51,12 @@ def test_add_noise_moments():
 
 def test_ddim_trailing_spacing():
     s = CosineSchedule(100)
-    assert s.coefficients("ddim", 10).k == (99, 89, 79, 69, 59, 49, 39, 29, 19, 9)
-    assert s.coefficients("ddim", 1).k == (99,)
-    assert s.coefficients("ddim", 100).k == tuple(range(99, -1, -1))
-    assert s.coefficients("ddpm").k == tuple(range(99, -1, -1))
-    assert not any(s.coefficients("ddim", 10).sigma)
-    assert s.coefficients("ddpm").sigma[-1] == 0 and all(s.coefficients("ddpm").sigma[:-1])
+    assert s.ddim_coefficients(10).k == (99, 89, 79, 69, 59, 49, 39, 29, 19, 9)
+    assert s.ddim_coefficients(1).k == (99,)
+    assert s.ddim_coefficients(100).k == tuple(range(99, -1, -1))
+    assert s.ddpm_coefficients().k == tuple(range(99, -1, -1))
+    assert not any(s.ddim_coefficients(10).sigma)
+    assert s.ddpm_coefficients().sigma[-1] == 0 and all(s.ddpm_coefficients().sigma[:-1])
 
 
 def gaussian_oracle(s: CosineSchedule, coef, mu: float, std: float):
@@ -69,10 +69,10 @@ def gaussian_oracle(s: CosineSchedule, coef, mu: float, std: float):
     return eps
 
 
-@pytest.mark.parametrize(("sampler", "steps"), [("ddpm", None), ("ddim", 50), ("ddim", 100)])
-def test_samplers_with_the_exact_denoiser_reproduce_the_data_distribution(sampler, steps):
+@pytest.mark.parametrize("steps", [None, 50, 100])  # None: the ancestral DDPM chain
+def test_samplers_with_the_exact_denoiser_reproduce_the_data_distribution(steps):
     s = CosineSchedule(100)
-    coef = s.coefficients(sampler, steps)
+    coef = s.ddpm_coefficients() if steps is None else s.ddim_coefficients(steps)
     g = torch.Generator().manual_seed(0)
     n, mu, std = 40_000, 0.2, 0.3
     a = torch.randn(n, 2, generator=g, dtype=torch.float64)
@@ -97,7 +97,7 @@ def test_each_step_is_the_papers_ddpm_update_and_the_textbook_ddim_one():
     x0 = torch.rand(64, 4, generator=g, dtype=torch.float64) * 1.8 - 0.9
     e = torch.randn(64, 4, generator=g, dtype=torch.float64)
     z = torch.randn(1, 64, 4, generator=g, dtype=torch.float64)
-    ddpm, ddim = s.coefficients("ddpm"), s.coefficients("ddim", 10)
+    ddpm, ddim = s.ddpm_coefficients(), s.ddim_coefficients(10)
     for i, k in enumerate(ddpm.k):
         a = ab[k].sqrt() * x0 + (1 - ab[k]).sqrt() * e
         want = (a - (1 - alpha[k]) / (1 - ab[k]).sqrt() * e) / alpha[k].sqrt() + sigma[k] * z[0]
@@ -114,8 +114,7 @@ def test_each_step_is_the_papers_ddpm_update_and_the_textbook_ddim_one():
 def test_samplers_with_the_exact_denoiser_of_a_point_land_on_it():
     s = CosineSchedule(100)
     x0 = torch.tensor([[0.5, -0.25, 0.0]], dtype=torch.float64)
-    for sampler, steps in (("ddpm", None), ("ddim", 10), ("ddim", 3)):
-        coef = s.coefficients(sampler, steps)
+    for coef in (s.ddpm_coefficients(), s.ddim_coefficients(10), s.ddim_coefficients(3)):
 
         def eps(a, i, coef=coef):
             ab = s.alpha_bar.double()[coef.k[i]].item()
@@ -130,22 +129,23 @@ def test_samplers_with_the_exact_denoiser_of_a_point_land_on_it():
 
 def test_ddim_is_deterministic_and_ddpm_needs_noise():
     s = CosineSchedule(100)
-    coef = s.coefficients("ddim", 10)
+    coef = s.ddim_coefficients(10)
     a = torch.randn(4, 3)
     model = lambda a, i: torch.tanh(a) * (i + 1) / 10  # noqa: E731
     assert torch.equal(ddpm_denoise(model, a, coef), ddpm_denoise(model, a, coef))
     with pytest.raises(ValueError, match="pass noise"):
-        ddpm_denoise(model, a, s.coefficients("ddpm"))
+        ddpm_denoise(model, a, s.ddpm_coefficients())
 
 
-def test_bad_sampler_and_steps_are_rejected():
+def test_bad_steps_are_rejected_and_coefficients_are_cached():
     s = CosineSchedule(100)
-    with pytest.raises(ValueError, match="valid: ddim, ddpm"):
-        s.coefficients("euler")
-    with pytest.raises(ValueError, match="all K=100 steps"):
-        s.coefficients("ddpm", 10)
-    with pytest.raises(ValueError, match=r"\[1, 100\]"):
-        s.coefficients("ddim", 101)
+    for bad in (0, 101, 2.0, True):
+        with pytest.raises(
+            ValueError, match=r"ddim steps must be an int in \[1, num_train_steps=100\]"
+        ):
+            s.ddim_coefficients(bad)
+    assert s.ddim_coefficients(7) is s.ddim_coefficients(7)
+    assert s.ddpm_coefficients() is s.ddpm_coefficients()
     with pytest.raises(ValueError, match="num_steps"):
         CosineSchedule(0)
 
@@ -179,3 +179,12 @@ def test_flow_interpolation_endpoints():
     assert torch.equal(flow_interpolate(x, eps, torch.ones(3)), x)
     mid = flow_interpolate(x, eps, torch.full((3,), 0.25))
     assert torch.allclose(mid, 0.25 * x + 0.75 * eps)
+
+
+def test_an_exact_clean_action_model_lands_on_the_point_in_one_step_or_many():
+    s = CosineSchedule(100)
+    x0 = torch.tensor([[0.5, -0.25, 0.0]], dtype=torch.float64)
+    a = torch.randn(1, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    for coef in (s.ddim_coefficients(1), s.ddim_coefficients(10)):
+        got = ddpm_denoise(lambda a, i: x0.clone(), a, coef, x0_model=True)
+        assert torch.allclose(got, x0, atol=1e-12)

@@ -112,3 +112,69 @@ def test_load_errors(tmp_path):
         save_checkpoint(tmp_path / "bad", {"a": torch.zeros(1)}, {"x": object()})
     with pytest.raises(TypeError, match="not tensors: \\['a'\\]"):
         save_checkpoint(tmp_path / "bad", {"a": [1.0]}, {})
+
+
+# ---------------------------------------------------------------- crash safety and bad files
+
+
+def _pair(tmp_path, name="ck", value=1.0, n=2):
+    tensors = {"w": torch.full((n,), value)}
+    save_checkpoint(tmp_path / name, tensors, {"n": n})
+    return checkpoint_paths(tmp_path / name)
+
+
+def test_new_weights_beside_an_old_json_load_as_the_new_checkpoint(tmp_path):
+    """A crash between the two renames of a save leaves new weights and the old JSON."""
+    weights, cfg = _pair(tmp_path, "old", 1.0, 2)
+    new_weights, _ = _pair(tmp_path, "new", 2.0, 3)
+    new_weights.replace(weights)  # the weights rename happened, the JSON one did not
+    with pytest.warns(UserWarning, match="differs from the config stored inside"):
+        tensors, config = load_checkpoint(tmp_path / "old")
+    assert config == {"n": 3} and torch.equal(tensors["w"], torch.full((3,), 2.0))
+    cfg.unlink()  # a crash before the first JSON ever landed: the weights alone still load
+    assert load_checkpoint(tmp_path / "old")[1] == {"n": 3}
+
+
+def test_both_files_get_the_mode_a_plain_open_gives_and_no_temporary_is_left(tmp_path):
+    weights, cfg = _pair(tmp_path)
+    (tmp_path / "plain").write_text("x")
+    mode = (tmp_path / "plain").stat().st_mode & 0o777
+    assert weights.stat().st_mode & 0o777 == cfg.stat().st_mode & 0o777 == mode
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.json", "ck.safetensors", "plain"]
+
+
+def test_bad_checkpoint_files_raise_errors_that_name_the_file(tmp_path):
+    weights, cfg = _pair(tmp_path)
+    good = weights.read_bytes()
+    for broken in (good[: len(good) // 2], b"", b"not safetensors at all"):
+        weights.write_bytes(broken)
+        with pytest.raises(ValueError, match=f"{weights}: not a readable safetensors file"):
+            load_checkpoint(tmp_path / "ck")
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(weights))  # no embedded config: the JSON is read
+    for text in ("{", "[1, 2]", "\xff"):
+        cfg.write_text(text, encoding="latin-1")
+        with pytest.raises(ValueError, match=f"{cfg}: "):
+            load_checkpoint(tmp_path / "ck")
+    cfg.unlink()
+    with pytest.raises(FileNotFoundError, match="missing: .*ck.json"):
+        load_checkpoint(tmp_path / "ck")
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_nan_or_inf_weights_are_refused(tmp_path, bad):
+    save_checkpoint(tmp_path / "ck", {"ok": torch.zeros(2), "w": torch.tensor([0.0, bad])}, {})
+    with pytest.raises(ValueError, match="ck.safetensors: tensor 'w' holds NaN or inf"):
+        load_checkpoint(tmp_path / "ck")
+
+
+def test_shipped_checkpoints_load_bit_identically_to_their_files():
+    from importlib import resources
+
+    from diffhead.adapters import ServoPolicy, shipped_checkpoints
+
+    for name in shipped_checkpoints():
+        raw = load_file(str(resources.files("diffhead") / "checkpoints" / f"{name}.safetensors"))
+        state = ServoPolicy.load(name).state_dict()
+        assert raw.keys() == state.keys() and all(torch.equal(raw[k], state[k]) for k in raw)

@@ -4,6 +4,7 @@ online / static runs that improve the policy, log, and resume after a kill."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,8 @@ from diffhead.train import (
     transition_specs,
 )
 from diffhead.train.presets import PRESETS, preset
+
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "diffhead" / "checkpoints"
 
 SPECS = {"id": ((), "int64"), "x": ((2, 3), "float32")}
 
@@ -178,16 +181,18 @@ def test_learner_schedule_and_ema():
 
 @pytest.mark.parametrize(
     ("changes", "match"),
-    [({"head": "mlp"}, "unknown head 'mlp'; valid: diffusion, regression"),
-     ({"objective": "score"}, "unknown objective 'score'; valid: flow, ddpm"),
-     ({"backbone": "resnet"}, "unknown backbone 'resnet'; valid: corners"),
-     ({"frames": 0}, "frames must be an int >= 1"),
-     ({"num_envs": 2.5}, "num_envs must be an int >= 1"),
-     ({"horizon": 4, "n_act": 5}, r"n_act must be in \[1, horizon=4\]"),
-     ({"expert_fraction": -0.1}, r"expert_fraction must be in \[0, 1\]"),
-     ({"lr": 0.0}, "lr must be > 0"),
-     ({"frames": 100, "warmup_frames": 100}, r"warmup_frames must be in \[0, frames\)")],
-)  # fmt: skip
+    [
+        ({"head": "mlp"}, "unknown head 'mlp'; valid: diffusion, regression"),
+        ({"objective": "score"}, "unknown objective 'score'; valid: flow, ddpm"),
+        ({"backbone": "resnet"}, "unknown backbone 'resnet'; valid: corners"),
+        ({"frames": 0}, "frames must be an int >= 1"),
+        ({"num_envs": 2.5}, "num_envs must be an int, got 2.5"),
+        ({"horizon": 4, "n_act": 5}, r"n_act must be in \[1, horizon=4\]"),
+        ({"expert_fraction": -0.1}, r"expert_fraction must be in \[0, 1\]"),
+        ({"lr": 0.0}, "lr must be > 0"),
+        ({"frames": 100, "warmup_frames": 100}, r"warmup_frames must be in \[0, frames\)"),
+    ],
+)
 def test_train_config_errors_name_the_valid_choices(changes, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(**changes)
@@ -205,13 +210,28 @@ def test_train_config_round_trips_and_presets_cover_the_shipped_names():
         TrainConfig.from_dict({**cfg.to_dict(), "epochz": 3})
     assert cfg.total_updates == (1000 - 10) // cfg.frames_per_update
     assert TrainConfig(static=True, frames=512, epochs=3, batch_size=64).total_updates == 24
-    names = {"diffusionvs", "diffusionvs-ddpm", "regression", "diffusionvs-pose",
-             "regression-pose"}  # fmt: skip
-    assert set(PRESETS) == names
+    shipped = {p.stem for p in CHECKPOINTS.glob("*.json")} - {"graphvs", "graphdiffvs"}
+    assert set(PRESETS) == shipped  # every preset made a shipped checkpoint, and back
     assert preset("diffusionvs-ddpm").objective == "ddpm"
     assert preset("regression-pose").head == "regression" and preset("regression-pose").with_pose
-    budget = {(p.frames, p.num_envs, p.width, p.depth, p.total_updates) for p in PRESETS.values()}
-    assert len(budget) == 1  # equal training budget for Table I
+
+    def budget(p):
+        stage1 = budget(preset(p.init)) if p.init else ()
+        return (
+            p.frames,
+            p.num_envs,
+            p.width,
+            p.depth,
+            p.total_updates,
+            p.observation,
+            p.sampling,
+            p.n_act,
+        ) + stage1
+
+    for name, cfg in PRESETS.items():  # the pairs of Table I: equal budget, other head
+        if cfg.head == "diffusion" and cfg.objective == "flow":
+            twin = name.replace("diffusionvs", "regression")
+            assert preset(twin).head == "regression" and budget(preset(twin)) == budget(cfg)
     with pytest.raises(ValueError, match="unknown preset 'dvs'; valid: diffusionvs"):
         preset("dvs")
 
@@ -226,11 +246,23 @@ def test_train_config_round_trips_and_presets_cover_the_shipped_names():
 # RE < 3 deg; measured 75-95 % for training seeds 0-1, 0 % untrained) and the median final TE
 # (measured 14-18x lower than untrained; the mean is dominated by the few feature losses).
 TINY_ONLINE = TrainConfig(
-    head="diffusion", with_pose=True, frames=8192, num_envs=256, frames_per_update=8,
-    warmup_frames=1024, width=128, depth=2, horizon=1, batch_size=128, lr=3e-3,
-    ema_decay=None, expert_fraction=0.5, eval_every=10**9, eval_trials=4,
+    head="diffusion",
+    with_pose=True,
+    frames=8192,
+    num_envs=256,
+    frames_per_update=8,
+    warmup_frames=1024,
+    width=128,
+    depth=2,
+    horizon=1,
+    batch_size=128,
+    lr=3e-3,
+    ema_decay=None,
+    expert_fraction=0.5,
+    eval_every=10**9,
+    eval_trials=4,
     checkpoint_every=10**9,
-)  # fmt: skip
+)
 
 
 def test_tiny_online_run_improves_success_over_the_untrained_policy(tmp_path):
@@ -265,10 +297,19 @@ class KilledAfterFirstCheckpoint(Run):
 
 
 TINY_RESUME = TrainConfig(
-    frames=1024, num_envs=16, frames_per_update=8, warmup_frames=128, width=32, depth=1,
-    horizon=2, batch_size=32, ema_decay=0.9, eval_every=10**9, eval_trials=2,
+    frames=1024,
+    num_envs=16,
+    frames_per_update=8,
+    warmup_frames=128,
+    width=32,
+    depth=1,
+    horizon=2,
+    batch_size=32,
+    ema_decay=0.9,
+    eval_every=10**9,
+    eval_trials=2,
     checkpoint_every=256,
-)  # fmt: skip
+)
 
 
 def test_resume_continues_the_step_count_and_gives_the_same_next_batch(tmp_path):
@@ -287,8 +328,10 @@ def test_resume_continues_the_step_count_and_gives_the_same_next_batch(tmp_path)
     got_opt = resumed.learner.optimizer.state_dict()["state"]
     assert ref_opt.keys() == got_opt.keys()
     for i in ref_opt:
-        assert all(torch.equal(torch.as_tensor(ref_opt[i][k]), torch.as_tensor(got_opt[i][k]))
-                   for k in ref_opt[i])  # fmt: skip
+        assert all(
+            torch.equal(torch.as_tensor(ref_opt[i][k]), torch.as_tensor(got_opt[i][k]))
+            for k in ref_opt[i]
+        )
     assert len(resumed.buffer) == len(killed.buffer) == 256
     assert resumed.buffer.cursor == killed.buffer.cursor
     for _ in range(2):
@@ -303,8 +346,18 @@ def test_resume_continues_the_step_count_and_gives_the_same_next_batch(tmp_path)
 
 
 def test_static_run_collects_once_then_trains_epochs_and_resumes_without_recollecting(tmp_path):
-    cfg = TrainConfig(static=True, frames=256, num_envs=16, epochs=2, width=32, depth=1,
-                      horizon=2, batch_size=32, ema_decay=None, eval_trials=2)  # fmt: skip
+    cfg = TrainConfig(
+        static=True,
+        frames=256,
+        num_envs=16,
+        epochs=2,
+        width=32,
+        depth=1,
+        horizon=2,
+        batch_size=32,
+        ema_decay=None,
+        eval_trials=2,
+    )
     killed = KilledAfterFirstCheckpoint(cfg, tmp_path, progress=False)
     with pytest.raises(Killed):  # dies right after the dataset is saved
         killed.train()

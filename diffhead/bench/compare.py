@@ -11,18 +11,25 @@ from __future__ import annotations
 from diffhead.bench.evaluate import Policy, evaluate
 
 PAPER_TABLE3: dict[str, dict[str, dict[str, float]]] = {
-    "graphvs": {"A": {"sr": 98, "te_cm": 0.22, "re_deg": 0.21},
-                "B": {"sr": 65, "te_cm": 0.44, "re_deg": 0.26},
-                "C": {"sr": 21, "te_cm": 0.64, "re_deg": 0.33}},
-    "graphdiffvs": {"A": {"sr": 100, "te_cm": 0.19, "re_deg": 0.14},
-                    "B": {"sr": 96, "te_cm": 0.27, "re_deg": 0.18},
-                    "C": {"sr": 52, "te_cm": 0.63, "re_deg": 0.35}},
-}  # fmt: skip
+    "graphvs": {
+        "A": {"sr": 98, "te_cm": 0.22, "re_deg": 0.21},
+        "B": {"sr": 65, "te_cm": 0.44, "re_deg": 0.26},
+        "C": {"sr": 21, "te_cm": 0.64, "re_deg": 0.33},
+    },
+    "graphdiffvs": {
+        "A": {"sr": 100, "te_cm": 0.19, "re_deg": 0.14},
+        "B": {"sr": 96, "te_cm": 0.27, "re_deg": 0.18},
+        "C": {"sr": 52, "te_cm": 0.63, "re_deg": 0.35},
+    },
+}
 """DiffusionVS paper, Table III: SR (%), TE (cm), RE (deg), 100 trials per set."""
 
 
 def compare(
-    policies: dict[str, Policy], sets: list[str], trials: int = 100, seed: int = 0,
+    policies: dict[str, Policy],
+    sets: list[str],
+    trials: int = 100,
+    seed: int = 0,
     progress: bool = True,
 ) -> dict:
     """{"trials", "seed", "rows": [{"method", "set", "sr" (%), "te_cm", "re_deg",
@@ -33,15 +40,20 @@ def compare(
         for name, policy in policies.items():
             r = evaluate(policy, s, trials=trials, seed=seed, progress=progress)
             none = not r.success().any()
-            rows.append({
-                "method": name, "set": s, "sr": 100 * r.sr,
-                "te_cm": None if none else 100 * r.te_mean,
-                "re_deg": None if none else r.re_mean,
-                "sr_paper_criterion": 100 * r.sr_paper, "feature_losses": r.feature_losses,
-                "smoothness": r.smoothness_mean, "paper": PAPER_TABLE3.get(name, {}).get(s),
-            })  # fmt: skip
-    return {"trials": trials, "seed": seed, "criterion": "TE < 1 cm and RE < 1 deg",
-            "rows": rows}  # fmt: skip
+            rows.append(
+                {
+                    "method": name,
+                    "set": s,
+                    "sr": 100 * r.sr,
+                    "te_cm": None if none else 100 * r.te_mean,
+                    "re_deg": None if none else r.re_mean,
+                    "sr_paper_criterion": 100 * r.sr_paper,
+                    "feature_losses": r.feature_losses,
+                    "smoothness": r.smoothness_mean,
+                    "paper": PAPER_TABLE3.get(name, {}).get(s),
+                }
+            )
+    return {"trials": trials, "seed": seed, "criterion": "TE < 1 cm and RE < 1 deg", "rows": rows}
 
 
 def _cell(x: float | None, fmt: str) -> str:
@@ -50,14 +62,22 @@ def _cell(x: float | None, fmt: str) -> str:
 
 def format_table(result: dict) -> str:
     """Table III as text: ours and the paper's SR / TE / RE for every (set, method) row."""
-    head = (f"{'Set':<4}{'Method':<13}{'SR %':>7}{'paper':>7}{'TE cm':>8}{'paper':>7}"
-            f"{'RE deg':>8}{'paper':>7}")  # fmt: skip
-    lines = [f"Table III ({result['trials']} trials per set, seed {result['seed']}, "
-             f"success: {result['criterion']})", head, "-" * len(head)]  # fmt: skip
+    head = (
+        f"{'Set':<4}{'Method':<13}{'SR %':>7}{'paper':>7}{'TE cm':>8}{'paper':>7}"
+        f"{'RE deg':>8}{'paper':>7}"
+    )
+    lines = [
+        f"Table III ({result['trials']} trials per set, seed {result['seed']}, "
+        f"success: {result['criterion']})",
+        head,
+        "-" * len(head),
+    ]
     for r in result["rows"]:
         p = r["paper"] or {}
-        lines.append(f"{r['set']:<4}{r['method']:<13}{_cell(r['sr'], '.0f'):>7}"
-                     f"{_cell(p.get('sr'), '.0f'):>7}{_cell(r['te_cm'], '.2f'):>8}"
-                     f"{_cell(p.get('te_cm'), '.2f'):>7}{_cell(r['re_deg'], '.2f'):>8}"
-                     f"{_cell(p.get('re_deg'), '.2f'):>7}")  # fmt: skip
+        lines.append(
+            f"{r['set']:<4}{r['method']:<13}{_cell(r['sr'], '.0f'):>7}"
+            f"{_cell(p.get('sr'), '.0f'):>7}{_cell(r['te_cm'], '.2f'):>8}"
+            f"{_cell(p.get('te_cm'), '.2f'):>7}{_cell(r['re_deg'], '.2f'):>8}"
+            f"{_cell(p.get('re_deg'), '.2f'):>7}"
+        )
     return "\n".join(lines)

@@ -31,8 +31,9 @@ class Episodes:
         if self.start.ndim != 3 or self.start.shape[1:] != (4, 4):
             raise ValueError(f"Episodes.start must be (n, 4, 4), got {self.start.shape}")
         if self.goal.shape != self.start.shape:
-            raise ValueError(f"Episodes.goal must match start {self.start.shape}, "
-                             f"got {self.goal.shape}")
+            raise ValueError(
+                f"Episodes.goal must match start {self.start.shape}, got {self.goal.shape}"
+            )
 
     def __len__(self) -> int:
         return len(self.start)

@@ -30,9 +30,10 @@ def evaluate(
     sampling: str = "A",
     trials: int = 100,
     seed: int = 0,
-    render: bool = False,
-    pixel_noise: float = 0.0,
+    render: bool | None = None,
+    pixel_noise: float | None = None,
     *,
+    observation: str = "exact",
     board: TagBoard | dict | str | None = None,
     camera: Camera | None = None,
     max_steps: int | None = None,
@@ -45,16 +46,34 @@ def evaluate(
     every env rendered and detected each step). Each episode runs until a feature loss or
     `max_steps` (default `control.defaults.MAX_STEPS`). The env is built with the policy's
     `n_obs` and `board` (a TagBoard config dict) when it has them; `board` given here wins.
-    Pixel noise (std, px) perturbs the current corners. `traces` episodes keep per-step TE/RE
-    and corner trails for `Report.plot`.
+    `observation` names what the policy sees, the goal corners included ("exact",
+    "gaussian:<px>", "detector", "rendered", ...: `diffhead.sim.observation`); `render` and
+    `pixel_noise` are its deprecated spellings. `traces` episodes keep per-step TE/RE and
+    corner trails for `Report.plot`.
     """
     n_obs = int(getattr(policy, "n_obs", 1))
     board = as_board(board if board is not None else getattr(policy, "board", None))
     camera = camera if camera is not None else Camera()
     max_steps = MAX_STEPS if max_steps is None else int(max_steps)
     eps = episodes(sampling, trials, seed, board=board, camera=camera)
-    env = ServoEnv(trials, sampling, board=board, camera=camera, n_obs=n_obs,
-                   pixel_noise=pixel_noise, max_steps=max_steps, render=render, seed=seed)
+    env = ServoEnv(
+        trials,
+        sampling,
+        board=board,
+        camera=camera,
+        n_obs=n_obs,
+        observation=observation,
+        max_steps=max_steps,
+        seed=seed,
+        render=render,
+        pixel_noise=pixel_noise,
+    )
+    with env:
+        return _run(policy, env, eps, max_steps, traces, progress)
+
+
+def _run(policy: Policy, env: ServoEnv, eps, max_steps: int, traces: int, progress: bool):
+    trials, board, camera = env.num_envs, env.board, env.camera
     obs = env.reset(episodes=eps)
     policy.reset()
     info = env.info()
@@ -86,13 +105,12 @@ def evaluate(
         "policy": repr(policy),
         "sampling": eps.set_name,
         "trials": trials,
-        "seed": seed,
-        "render": bool(render),
-        "pixel_noise": float(pixel_noise),
+        "seed": eps.seed,
+        "observation": env.observation.to_dict(),
         "dt": env.dt,
         "max_steps": max_steps,
         "max_lost_frames": env.max_lost_frames,
-        "n_obs": n_obs,
+        "n_obs": env.n_obs,
         "sample_margin_px": SAMPLE_MARGIN_PX,
         "board": board.to_dict(),
         "camera": camera.to_dict(),

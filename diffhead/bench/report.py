@@ -26,7 +26,7 @@ def _mean(x: np.ndarray) -> float:
 class Report:
     """Results of `evaluate`, one entry per episode in the per-episode lists.
 
-    config: what ran (set, trials, seed, render, pixel noise, dt, max steps, board, camera,
+    config: what ran (set, trials, seed, observation model, dt, max steps, board, camera,
         policy description). te (m), re (deg): final errors. feature_loss: episode ended by a
         feature loss. steps: steps taken. converge_step: first step from which the primary
         criterion holds to the end (None if it never does). smoothness: mean |a_t - a_(t-1)|
@@ -47,11 +47,15 @@ class Report:
     def success(self, criterion: str = "primary") -> np.ndarray:
         """(n,) bool success under a criterion of `CRITERIA`."""
         if criterion not in CRITERIA:
-            raise ValueError(f"unknown criterion {criterion!r}; choose one of "
-                             f"{', '.join(CRITERIA)}")
+            raise ValueError(
+                f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}"
+            )
         te_max, re_max = CRITERIA[criterion]
-        return (~np.asarray(self.feature_loss, dtype=bool) & (np.asarray(self.te) < te_max)
-                & (np.asarray(self.re) < re_max))
+        return (
+            ~np.asarray(self.feature_loss, dtype=bool)
+            & (np.asarray(self.te) < te_max)
+            & (np.asarray(self.re) < re_max)
+        )
 
     @property
     def trials(self) -> int:
@@ -98,8 +102,11 @@ class Report:
     def steps_to_converge(self) -> float:
         """Mean converge_step over primary successes (nan if none)."""
         s = self.success()
-        return _mean(np.array([c for c, ok in zip(self.converge_step, s, strict=True) if ok],
-                              dtype=np.float64))
+        return _mean(
+            np.array(
+                [c for c, ok in zip(self.converge_step, s, strict=True) if ok], dtype=np.float64
+            )
+        )
 
     @property
     def smoothness_mean(self) -> float:
@@ -148,9 +155,10 @@ class Report:
 
     def __str__(self) -> str:
         c = self.config
-        mode = "rendered" if c.get("render") else "analytic"
-        head = (f"{c.get('policy', '?')} on Set {c.get('sampling', '?')}: {self.trials} trials, "
-                f"seed {c.get('seed')}, {mode}, pixel noise {c.get('pixel_noise', 0.0)} px")
+        head = (
+            f"{c.get('policy', '?')} on Set {c.get('sampling', '?')}: {self.trials} trials, "
+            f"seed {c.get('seed')}, observation {observation_name(c)}"
+        )
 
         def fmt(x: float, scale: float = 1.0) -> str:
             return "-" if math.isnan(x) else f"{x * scale:.4g}"
@@ -159,10 +167,11 @@ class Report:
             ("SR primary (TE<1cm, RE<1deg)", f"{100 * self.sr:.1f} %"),
             ("SR paper (TE<5cm, RE<3deg)", f"{100 * self.sr_paper:.1f} %"),
             ("SR strict (TE<1mm, RE<0.5deg)", f"{100 * self.sr_strict:.1f} %"),
-            ("TE mean, successes / all (mm)",
-             f"{fmt(self.te_mean, 1e3)} / {fmt(self.te_mean_all, 1e3)}"),
-            ("RE mean, successes / all (deg)",
-             f"{fmt(self.re_mean)} / {fmt(self.re_mean_all)}"),
+            (
+                "TE mean, successes / all (mm)",
+                f"{fmt(self.te_mean, 1e3)} / {fmt(self.te_mean_all, 1e3)}",
+            ),
+            ("RE mean, successes / all (deg)", f"{fmt(self.re_mean)} / {fmt(self.re_mean_all)}"),
             ("feature losses", f"{self.feature_losses}"),
             ("steps to converge (mean)", fmt(self.steps_to_converge)),
             ("smoothness (final 20 steps)", fmt(self.smoothness_mean)),
@@ -208,3 +217,13 @@ class Report:
         fig.tight_layout()
         fig.savefig(path, dpi=100)
         plt.close(fig)
+
+
+def observation_name(config: dict) -> str:
+    """The observation model a report's config records (older reports: render / pixel_noise)."""
+    if "observation" in config:
+        return config["observation"]["name"]
+    if config.get("render"):
+        return "rendered:subpix"
+    noise = config.get("pixel_noise", 0.0)
+    return f"gaussian:{noise:g} (current corners only)" if noise else "exact"

@@ -13,7 +13,15 @@ from diffhead.control.laws import (
     pbvs_pose,
     point3d_interaction,
 )
-from diffhead.control.policies import CONTROLLERS, IBVS, PBVS, Expert, make_controller
+from diffhead.control.policies import (
+    CONTROLLERS,
+    IBVS,
+    IMAGE_ONLY,
+    PBVS,
+    Expert,
+    PnPPBVS,
+    make_controller,
+)
 
 __all__ = [
     "CONTROLLERS",
@@ -21,9 +29,11 @@ __all__ = [
     "GAIN",
     "HYBRID_IMAGE_WEIGHT",
     "IBVS",
+    "IMAGE_ONLY",
     "MAX_LOST_FRAMES",
     "MAX_STEPS",
     "PBVS",
+    "PnPPBVS",
     "Expert",
     "hybrid_points",
     "ibvs_points",

@@ -8,6 +8,9 @@ pose), which the world provides in analytic and rendered mode alike:
   with the true depth of the current points, of the desired points, or both (mean of the two
   interaction matrices).
 * `PBVS`: the true relative pose `pose` = T_dc.
+
+`PnPPBVS` reads no privileged field: it estimates the board in the current and the goal view
+from the observed corners alone (`solvePnP`), as a controller on a real camera must.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from diffhead.control.laws import (
     pbvs_points,
     pbvs_pose,
 )
+from diffhead.control.pnp import board_points
 from diffhead.obs import ServoObs
 
 EXPERT_LAWS = ("hybrid", "paper")
@@ -118,19 +122,71 @@ class PBVS(_Stateless):
         return f"PBVS(gain={self.gain})"
 
 
-CONTROLLERS: dict[str, Callable[[], _Stateless]] = {
+class PnPPBVS(_Stateless):
+    """Classical PBVS from images only: the board's pose in the current and in the goal view
+    by PnP on the observed corners (`control.pnp.board_points`), then a 3D-point law on the
+    estimated points: law="paper" is the paper's -gain L_P^+ (P - P*), law="hybrid" the
+    visibility-keeping expert law. Envs whose current or goal view cannot be solved (a corner
+    not detected) get a zero twist.
+
+    board: the TagBoard (or its config dict or preset name) whose corners the observations
+        hold; `evaluate` reads its config.
+    """
+
+    def __init__(self, board=None, gain: float = GAIN, law: str = "paper") -> None:
+        from diffhead.sim.board import as_board  # the world's board; sim imports control
+
+        if law not in EXPERT_LAWS:
+            raise ValueError(f"unknown law {law!r}; choose one of {', '.join(EXPERT_LAWS)}")
+        self._board = as_board(board)
+        self.gain, self.law = float(gain), law
+        self._expert = Expert(gain=self.gain, law=law)
+
+    @property
+    def board(self) -> dict:
+        return self._board.to_dict()
+
+    def act(self, obs: ServoObs) -> np.ndarray:
+        corners = self._board.corners
+        if obs.n_points != len(corners):
+            raise ValueError(f"observations hold {obs.n_points} corners, the board {len(corners)}")
+        desired_ok = np.ones(obs.valid.shape, dtype=bool)
+        P, ok = board_points(obs.current[:, -1], obs.valid, corners)
+        P_star, ok_star = board_points(obs.desired, desired_ok, corners)
+        solved = ok & ok_star
+        twist = np.zeros((obs.batch_size, 6))
+        if solved.any():
+            twist[solved] = self._expert.twist(P[solved], P_star[solved])
+        return twist
+
+    def __repr__(self) -> str:
+        return (
+            f"PnPPBVS(tags={self._board.num_tags}, tag_size={self._board.tag_size}, "
+            f"gain={self.gain}, law={self.law!r})"
+        )
+
+
+CONTROLLERS: dict[str, Callable[..., _Stateless]] = {
     "expert": lambda: Expert(law="hybrid"),
     "expert-paper": lambda: Expert(law="paper"),
     "pbvs": PBVS,
     "ibvs-current": lambda: IBVS("current"),
     "ibvs-desired": lambda: IBVS("desired"),
     "ibvs-mean": lambda: IBVS("mean"),
+    "pnp-pbvs": lambda board=None: PnPPBVS(board, law="paper"),
+    "pnp-hybrid": lambda board=None: PnPPBVS(board, law="hybrid"),
 }
 """Controller names (for the CLI) -> factories with the default gain."""
 
+IMAGE_ONLY = ("pnp-pbvs", "pnp-hybrid")
+"""Controllers that read no privileged field (they take the board their corners come from)."""
 
-def make_controller(name: str) -> Expert | IBVS | PBVS:
-    """A controller by name: one of `CONTROLLERS` (expert, expert-paper, pbvs, ibvs-*)."""
+
+def make_controller(name: str, board=None) -> Expert | IBVS | PBVS | PnPPBVS:
+    """A controller by name: one of `CONTROLLERS` (expert, expert-paper, pbvs, ibvs-*,
+    pnp-*); `board` is used by the image-only ones (default: one 0.2 m tag)."""
+    if name in IMAGE_ONLY:
+        return CONTROLLERS[name](board)
     try:
         return CONTROLLERS[name]()
     except KeyError:

@@ -13,8 +13,11 @@ from diffhead.sim.camera import Camera
 from diffhead.sim.env import ServoEnv
 from diffhead.sim.sampling import SAMPLE_MARGIN_PX, SAMPLING_SETS, SamplingSet, get_sampling_set
 
-_LAZY = {"PyBulletScene": "diffhead.sim.render", "TagDetector": "diffhead.sim.detect",
-         "ImageObserver": "diffhead.sim.observer"}
+_LAZY = {
+    "PyBulletScene": "diffhead.sim.render",
+    "TagDetector": "diffhead.sim.detect",
+    "ImageObserver": "diffhead.sim.observer",
+}
 
 
 def __getattr__(name: str) -> Any:

@@ -37,8 +37,10 @@ class TagBoard:
         if not np.isfinite(self.gap) or self.gap < 0:
             raise ValueError(f"gap must be >= 0 metres, got {self.gap}")
         if self.first_id < 0 or self.first_id + self.num_tags > 587:
-            raise ValueError(f"tag ids {self.first_id}..{self.first_id + self.num_tags - 1} "
-                             "are outside AprilTag 36h11 (0..586)")
+            raise ValueError(
+                f"tag ids {self.first_id}..{self.first_id + self.num_tags - 1} "
+                "are outside AprilTag 36h11 (0..586)"
+            )
 
     @classmethod
     def grid(cls, rows: int, cols: int, **kwargs) -> TagBoard:

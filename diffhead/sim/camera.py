@@ -7,11 +7,15 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from diffhead._config import check_fields
+
 
 @dataclass(frozen=True)
 class Camera:
     """Pinhole intrinsics in pixels. Default: 640x480, f = 600 px (about 56 x 44 deg field of
     view), principal point at the image centre ((W-1)/2, (H-1)/2) in pixel-centre coordinates.
+    `width` and `height` are ints, the rest finite numbers, the focal lengths > 0 (ValueError
+    naming the field otherwise).
     """
 
     width: int = 640
@@ -22,6 +26,7 @@ class Camera:
     cy: float = 239.5
 
     def __post_init__(self) -> None:
+        check_fields(self)  # int sizes, finite float intrinsics
         if self.width < 1 or self.height < 1:
             raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
         if not (self.fx > 0 and self.fy > 0):
@@ -63,8 +68,12 @@ class Camera:
     def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """(...,) bool: pixel (..., 2) lies at least `margin` px inside the image border."""
         u, v = uv[..., 0], uv[..., 1]
-        return ((u >= margin - 0.5) & (u <= self.width - 0.5 - margin)
-                & (v >= margin - 0.5) & (v <= self.height - 0.5 - margin))
+        return (
+            (u >= margin - 0.5)
+            & (u <= self.width - 0.5 - margin)
+            & (v >= margin - 0.5)
+            & (v <= self.height - 0.5 - margin)
+        )
 
     def to_dict(self) -> dict:
         return asdict(self)

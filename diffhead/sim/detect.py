@@ -9,26 +9,37 @@ from diffhead.sim.board import TagBoard
 
 REFINE_METHODS = ("none", "subpix", "contour", "apriltag")
 
+DEFAULT_REFINE = "apriltag"
+"""The corner refinement of the world's detector, chosen by the pose it yields rather than its
+median corner error (`benchmarks/detector_choice.py`): on TinyRenderer's unsmoothed images
+"subpix" gives each corner its own error, fixed for a given view, which PnP turns into
+millimetres and a classical controller stalls on; "apriltag" has a larger median error, but
+it is mostly one constant offset shared by every corner, which cancels between the current
+and the goal view. On a real camera, choose the same way: servo a classical controller on
+the detected corners and keep the refinement it converges with."""
+
 
 class TagDetector:
     """Finds a board's tags in an image and returns their corners in `board.corners` order.
 
-    refine: corner refinement, one of "none", "subpix" (default; OpenCV's cornerSubPix,
-        ~0.1-0.3 px on rendered frames), "contour", "apriltag".
+    refine: corner refinement, one of "none", "subpix" (OpenCV's cornerSubPix), "contour",
+        "apriltag" (default: `DEFAULT_REFINE` says why).
     Detected ids that are not on the board are ignored; a board id detected more than once is
     ambiguous and counts as not found.
     """
 
-    def __init__(self, board: TagBoard, *, refine: str = "subpix") -> None:
+    def __init__(self, board: TagBoard, *, refine: str = DEFAULT_REFINE) -> None:
         if refine not in REFINE_METHODS:
             raise ValueError(f"unknown refine {refine!r}; valid choices: {REFINE_METHODS}")
         cv2 = require("cv2")
         self.board, self.refine = board, refine
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = {
-            "none": cv2.aruco.CORNER_REFINE_NONE, "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+            "none": cv2.aruco.CORNER_REFINE_NONE,
+            "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
             "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
-            "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}[refine]
+            "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+        }[refine]
         dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
         self._cv2 = cv2
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
@@ -41,9 +52,12 @@ class TagDetector:
         """
         image = np.asarray(image)
         if image.dtype != np.uint8 or not (
-                image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4))):
-            raise ValueError("image must be uint8 (H, W), (H, W, 3) RGB or (H, W, 4) RGBA, got "
-                             f"{image.dtype} {image.shape}")
+            image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4))
+        ):
+            raise ValueError(
+                "image must be uint8 (H, W), (H, W, 3) RGB or (H, W, 4) RGBA, got "
+                f"{image.dtype} {image.shape}"
+            )
         if image.ndim == 3:
             code = self._cv2.COLOR_RGB2GRAY if image.shape[2] == 3 else self._cv2.COLOR_RGBA2GRAY
             image = self._cv2.cvtColor(image, code)

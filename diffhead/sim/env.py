@@ -1,16 +1,18 @@
 """`ServoEnv`: a batched camera servoing over an AprilTag board.
 
 State per env: the camera pose T_wc, the goal pose T_wd, a step counter and a done flag.
-Analytic mode (default) observes the board corners by exact projection (plus optional pixel
-noise), vectorized over envs. Rendered mode (`render=True`) observes them by rendering each
-env's camera image with PyBullet and detecting the tag with OpenCV (a Python loop over envs,
-which is what rendering costs).
+What the policy sees is an observation model (`diffhead.sim.observation`, chosen by name):
+exact projection (default, vectorized), Gaussian pixel noise, the calibrated `detector` model,
+or PyBullet rendering + OpenCV detection (a Python loop over envs, which is what rendering
+costs). The goal corners go through the same model as the current ones.
 
 Episode end (`done = feature_loss | timeout`):
-* analytic: a feature loss is any corner leaving the image (outside the pixel area, or less
-  than MIN_DEPTH in front of the camera) after a step;
-* rendered: a feature loss is `max_lost_frames` consecutive frames in which some corner was
-  not detected (a frame where the tag is not found gives `valid = False` for its points);
+* models that never miss a corner in the image (exact, gaussian): a feature loss is any corner
+  leaving the image (outside the pixel area, or less than MIN_DEPTH in front of the camera)
+  after a step;
+* models that can miss (rendered, detector): a feature loss is `max_lost_frames` consecutive
+  frames in which some corner was not detected (a frame where the tag is not found gives
+  `valid = False` for its points);
 * timeout: `max_steps` steps taken.
 Done envs stay frozen (twist ignored, observation and info unchanged) until reset. The env
 never resets itself: call `reset(mask=info["done"])`.
@@ -18,6 +20,7 @@ never resets itself: call `reset(mask=info["done"])`.
 
 from __future__ import annotations
 
+import warnings
 from typing import Protocol
 
 import numpy as np
@@ -28,7 +31,8 @@ from diffhead.geometry import pose_errors, se3_exp, se3_inv
 from diffhead.obs import ServoObs
 from diffhead.sim.board import TagBoard, as_board
 from diffhead.sim.camera import Camera
-from diffhead.sim.sampling import MIN_DEPTH, SamplingSet, get_sampling_set
+from diffhead.sim.observation import ObservationModel, in_view, make_observation
+from diffhead.sim.sampling import SamplingSet, get_sampling_set
 
 
 class PosePairs(Protocol):
@@ -43,40 +47,44 @@ class ServoEnv:
 
     Args:
         num_envs: number of parallel envs B (>= 1).
-        sampling: a set name of `SAMPLING_SETS` ("A", "B", "C") or a SamplingSet.
+        sampling: a set name of `SAMPLING_SETS` ("A", "B", "C"), a SamplingSet, or a sequence
+            of them (a mix: env i draws its episodes from sampling[i % len(sampling)]).
         board: a TagBoard, its dict config or a preset name (default: one 0.2 m tag).
         camera: a Camera (default 640x480, f = 600 px).
         n_obs: frames of corner history in `ServoObs.current` (oldest first).
-        pixel_noise: std (px) of Gaussian noise added to the current corners each frame.
-        dt: control period (s); max_steps: steps before timeout; max_lost_frames: rendered-mode
-            consecutive undetected frames before a feature loss (defaults: `control.defaults`).
-        render: observe through PyBullet + OpenCV detection instead of exact projection.
+        observation: the observation model's name ("exact", "gaussian:<px>", "detector",
+            "rendered", ...; see `diffhead.sim.observation`) or a model built for this env.
+        dt: control period (s); max_steps: steps before timeout; max_lost_frames: consecutive
+            frames with a missed corner before a feature loss, for models that can miss
+            (defaults: `control.defaults`).
         seed: seed of the env's generator (poses and noise).
+        pixel_noise, render: deprecated spellings of observation="gaussian:<px>" (which now
+            perturbs the goal corners too) and observation="rendered".
         expert: the law behind `expert()` / `expert_chunk()` (default `Expert()`).
     """
 
     def __init__(
         self,
         num_envs: int,
-        sampling: str | SamplingSet = "A",
+        sampling: str | SamplingSet | tuple[str | SamplingSet, ...] = "A",
         *,
         board: TagBoard | dict | str | None = None,
         camera: Camera | None = None,
         n_obs: int = 1,
-        pixel_noise: float = 0.0,
+        observation: str | ObservationModel = "exact",
         dt: float = DT,
         max_steps: int = MAX_STEPS,
-        render: bool = False,
         max_lost_frames: int = MAX_LOST_FRAMES,
         seed: int | None = None,
         expert: Expert | None = None,
+        pixel_noise: float | None = None,
+        render: bool | None = None,
     ) -> None:
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         if not isinstance(n_obs, (int, np.integer)) or n_obs < 1:
             raise ValueError(f"n_obs must be an int >= 1, got {n_obs!r}")
-        if not (np.isfinite(pixel_noise) and pixel_noise >= 0):
-            raise ValueError(f"pixel_noise must be a std >= 0 in pixels, got {pixel_noise}")
+        observation = _legacy_observation(observation, pixel_noise, render)
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive time in seconds, got {dt}")
         if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
@@ -84,22 +92,20 @@ class ServoEnv:
         if not isinstance(max_lost_frames, (int, np.integer)) or max_lost_frames < 1:
             raise ValueError(f"max_lost_frames must be an int >= 1, got {max_lost_frames!r}")
         self.num_envs, self.n_obs = int(num_envs), int(n_obs)
-        self.sampling = get_sampling_set(sampling)
+        mix = sampling if isinstance(sampling, (tuple, list)) else (sampling,)
+        if not mix:
+            raise ValueError("sampling must name at least one set")
+        self.samplings = tuple(get_sampling_set(m) for m in mix)
+        self.sampling = self.samplings[0]
+        self._set_of_env = np.arange(self.num_envs) % len(self.samplings)
         self._board = as_board(board)
         self._camera = camera if camera is not None else Camera()
-        self.pixel_noise, self.dt = float(pixel_noise), float(dt)
+        self.dt = float(dt)
         self.max_steps, self.max_lost_frames = int(max_steps), int(max_lost_frames)
-        self.render = bool(render)
         self.expert_policy = expert if expert is not None else Expert()
         self._rng = np.random.default_rng(seed)
         self._corners = self._board.corners
-        self._scene = self._detector = None
-        if self.render:
-            from diffhead.sim.detect import TagDetector
-            from diffhead.sim.render import PyBulletScene
-
-            self._scene = PyBulletScene(self._board, self._camera)
-            self._detector = TagDetector(self._board)
+        self.observation = make_observation(observation, self._board, self._camera, self.num_envs)
         B, N = self.num_envs, self._board.num_points
         eye = np.broadcast_to(np.eye(4), (B, 4, 4))
         self._T_wc, self._T_wd = eye.copy(), eye.copy()
@@ -136,6 +142,21 @@ class ServoEnv:
         return self._T_wd.copy()
 
     @property
+    def render(self) -> bool:
+        """Whether frames are rendered and detected (the `rendered` observation model)."""
+        return self.observation.spec.startswith("rendered")
+
+    def close(self) -> None:
+        """Release the observation model's resources (a renderer's client); idempotent."""
+        self.observation.close()
+
+    def __enter__(self) -> ServoEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
     def steps(self) -> np.ndarray:
         return self._steps.copy()
 
@@ -164,20 +185,19 @@ class ServoEnv:
             for name in ("start", "goal"):
                 a = np.asarray(getattr(episodes, name), dtype=np.float64)
                 if a.shape != (self.num_envs, 4, 4) or not np.all(np.isfinite(a)):
-                    raise ValueError(f"episodes.{name} must be finite ({self.num_envs}, 4, 4) "
-                                     f"(one pair per env), got {a.shape}")
+                    raise ValueError(
+                        f"episodes.{name} must be finite ({self.num_envs}, 4, 4) "
+                        f"(one pair per env), got {a.shape}"
+                    )
                 pairs.append(a[idx])
             start, goal = pairs
         else:
-            start = self.sampling.sample(len(idx), rng, self._board, self._camera)
-            goal = self.sampling.sample(len(idx), rng, self._board, self._camera)
+            start, goal = self._sample_pairs(idx, rng)
         P_star = self._camera.to_camera(self._corners, goal)
-        if self.render:
-            desired, desired_ok = self._detect(goal, rng, noise=False)
-        else:
-            desired, desired_ok = self._project(P_star, rng, noise=False)
+        self.observation.reset(idx, rng)
+        desired, desired_ok = self.observation.observe(idx, goal, P_star, rng, goal=True)
         P = self._camera.to_camera(self._corners, start)
-        frame, ok = self._observe_frame(start, P, rng)
+        frame, ok = self.observation.observe(idx, start, P, rng, goal=False)
         # commit (nothing above touched the state)
         self._rng = rng
         self._T_wc[idx], self._T_wd[idx] = start, goal
@@ -203,8 +223,9 @@ class ServoEnv:
             raise RuntimeError("call reset() before step()")
         twist = np.asarray(twist, dtype=np.float64)
         if twist.shape != (self.num_envs, 6):
-            raise ValueError(f"twist must be ({self.num_envs}, 6) = (v, w) per env, "
-                             f"got {twist.shape}")
+            raise ValueError(
+                f"twist must be ({self.num_envs}, 6) = (v, w) per env, got {twist.shape}"
+            )
         if not np.all(np.isfinite(twist)):
             bad = np.flatnonzero(~np.all(np.isfinite(twist), axis=1))
             raise ValueError(f"twist contains NaN or inf (envs {bad[:10].tolist()})")
@@ -215,15 +236,16 @@ class ServoEnv:
         in_view = self._in_view(P)
         visible = in_view.all(axis=-1)
         lost_run, feature_loss = self._lost_run, self._feature_loss
-        if self.render:
-            idx = np.flatnonzero(active)
-            frame, ok = self._hist[:, -1].copy(), self._valid.copy()
-            frame[idx], ok[idx] = self._observe_frame(T_wc[idx], P[idx], self._rng)
+        idx = np.flatnonzero(active)
+        frame, ok = self._hist[:, -1].copy(), self._valid.copy()
+        frame[idx], ok[idx] = self.observation.observe(
+            idx, T_wc[idx], P[idx], self._rng, goal=False
+        )
+        if self.observation.can_miss:
             lost_frame = ~(ok & self._desired_ok).all(axis=-1)
             lost_run = np.where(active, np.where(lost_frame, lost_run + 1, 0), lost_run)
             feature_loss = feature_loss | (active & (lost_run >= self.max_lost_frames))
         else:
-            frame, ok = self._observe_frame(T_wc, P, self._rng)
             feature_loss = feature_loss | (active & ~visible)
         hist = np.concatenate([self._hist[:, 1:], frame[:, None]], axis=1)
         te, re = pose_errors(T_wc, self._T_wd)
@@ -290,47 +312,50 @@ class ServoEnv:
             return np.arange(self.num_envs)
         mask = np.asarray(mask)
         if mask.shape != (self.num_envs,) or mask.dtype != bool:
-            raise ValueError(f"mask must be a ({self.num_envs},) bool array, got "
-                             f"{mask.shape} {mask.dtype}")
+            raise ValueError(
+                f"mask must be a ({self.num_envs},) bool array, got {mask.shape} {mask.dtype}"
+            )
         if not self._has_reset and not mask.all():
             raise RuntimeError("the first reset() must restart every env (mask=None)")
         return np.flatnonzero(mask)
 
+    def _sample_pairs(
+        self, idx: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Fresh (start, goal) poses (k, 4, 4) for envs idx, each from its env's set."""
+        start, goal = np.empty((len(idx), 4, 4)), np.empty((len(idx), 4, 4))
+        for k, sampling in enumerate(self.samplings):
+            rows = np.flatnonzero(self._set_of_env[idx] == k)
+            start[rows] = sampling.sample(len(rows), rng, self._board, self._camera)
+            goal[rows] = sampling.sample(len(rows), rng, self._board, self._camera)
+        return start, goal
+
     def _in_view(self, P: np.ndarray) -> np.ndarray:
         """(k, N) bool: point in front (>= MIN_DEPTH) and inside the image."""
-        z = P[..., 2]
-        safe = np.where(z > MIN_DEPTH, z, 1.0)
-        uv = self._camera.to_pixels(P[..., :2] / safe[..., None])
-        return (z >= MIN_DEPTH) & self._camera.in_image(uv)
+        return in_view(P, self._camera)
 
-    def _project(
-        self, P: np.ndarray, rng: np.random.Generator, noise: bool
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Analytic corners: normalized (k, N, 2) with zeros where invalid, valid (k, N)."""
-        ok = self._in_view(P)
-        x = P[..., :2] / np.where(ok, P[..., 2], 1.0)[..., None]
-        if noise and self.pixel_noise > 0:
-            f = np.array([self._camera.fx, self._camera.fy])
-            x = x + rng.normal(0.0, self.pixel_noise, size=x.shape) / f
-        return np.where(ok[..., None], x, 0.0), ok
 
-    def _detect(
-        self, T_wc: np.ndarray, rng: np.random.Generator, noise: bool
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Rendered corners: render each pose, detect, normalize (zeros where undetected)."""
-        k, N = len(T_wc), self._board.num_points
-        uv, ok = np.zeros((k, N, 2)), np.zeros((k, N), dtype=bool)
-        for i in range(k):
-            uv[i], ok[i] = self._detector.detect_points(self._scene.render(T_wc[i]))
-        if noise and self.pixel_noise > 0:
-            uv = uv + rng.normal(0.0, self.pixel_noise, size=uv.shape)
-        ok &= np.all(np.isfinite(uv), axis=-1)
-        x = self._camera.normalize(np.where(ok[..., None], uv, 0.0))
-        return np.where(ok[..., None], x, 0.0), ok
-
-    def _observe_frame(
-        self, T_wc: np.ndarray, P: np.ndarray, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray]:
-        if self.render:
-            return self._detect(T_wc, rng, noise=True)
-        return self._project(P, rng, noise=True)
+def _legacy_observation(
+    observation: str | ObservationModel, pixel_noise: float | None, render: bool | None
+) -> str | ObservationModel:
+    """Map the deprecated `pixel_noise=` / `render=` arguments onto an observation name."""
+    if pixel_noise is None and render is None:
+        return observation
+    if observation != "exact":
+        raise ValueError(
+            "give observation= alone; pixel_noise= and render= are its deprecated spellings"
+        )
+    warnings.warn(
+        "ServoEnv(pixel_noise=, render=) are deprecated: use observation="
+        "'gaussian:<px>' or 'rendered' (gaussian noise now perturbs the goal corners "
+        "too)",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    if render:
+        if pixel_noise:
+            raise ValueError("pixel noise on rendered frames is not an observation model")
+        return "rendered"
+    if pixel_noise is not None and not (np.isfinite(pixel_noise) and pixel_noise >= 0):
+        raise ValueError(f"pixel_noise must be a std >= 0 in pixels, got {pixel_noise}")
+    return f"gaussian:{float(pixel_noise):g}" if pixel_noise else "exact"

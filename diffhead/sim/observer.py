@@ -11,6 +11,7 @@ import numpy as np
 from diffhead.obs import ServoObs
 from diffhead.sim.board import TagBoard, as_board
 from diffhead.sim.camera import Camera
+from diffhead.sim.detect import DEFAULT_REFINE, TagDetector
 
 
 class ImageObserver:
@@ -26,10 +27,14 @@ class ImageObserver:
     returns a zero twist) instead of acting on stale data.
     """
 
-    def __init__(self, camera: Camera, board: TagBoard | dict | str | None = None, *,
-                 n_obs: int = 1, refine: str = "subpix") -> None:  # fmt: skip
-        from diffhead.sim.detect import TagDetector
-
+    def __init__(
+        self,
+        camera: Camera,
+        board: TagBoard | dict | str | None = None,
+        *,
+        n_obs: int = 1,
+        refine: str = DEFAULT_REFINE,
+    ) -> None:
         if n_obs < 1:
             raise ValueError(f"n_obs must be >= 1, got {n_obs}")
         self.camera, self.board, self.n_obs = camera, as_board(board), int(n_obs)
@@ -38,16 +43,32 @@ class ImageObserver:
         self._hist: np.ndarray | None = None
 
     def _normalized(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # normalizing with the intrinsics of another image size gives wrong, plausible corners
+        size, want = np.shape(image)[1::-1], (self.camera.width, self.camera.height)
+        if len(size) != 2 or tuple(size) != want:
+            raise ValueError(
+                f"the frame is {'x'.join(map(str, size)) or 'not an image'} px, the "
+                f"camera's intrinsics are for {want[0]}x{want[1]} px; resize or "
+                "crop the frame, or give ImageObserver that camera"
+            )
         corners, valid = self.detector.detect_points(image)
         return self.camera.normalize(np.where(valid[:, None], corners, 0.0)), valid
 
-    def set_goal(self, image: np.ndarray) -> None:
-        """Detect the desired corners in the goal image; raise if the board is not fully seen."""
-        x, valid = self._normalized(image)
-        if not valid.all():
-            raise ValueError(f"the goal image shows {int(valid.sum())} of {valid.size} corners; "
-                             "the goal view must show the whole board")
-        self.desired, self._hist = x, None
+    def set_goal(self, image: np.ndarray, *more: np.ndarray) -> None:
+        """Detect the desired corners in the goal image, averaged over `more` frames of the
+        same still view if given (a detection error in the goal view is a wrong target that
+        no controller removes; averaging k frames of a noisy camera shrinks it by sqrt(k)).
+        Raises if some frame does not show the whole board."""
+        xs = []
+        for k, frame in enumerate((image, *more)):
+            x, valid = self._normalized(frame)
+            if not valid.all():
+                raise ValueError(
+                    f"goal frame {k} shows {int(valid.sum())} of {valid.size} "
+                    "corners; the goal view must show the whole board"
+                )
+            xs.append(x)
+        self.desired, self._hist = np.mean(xs, axis=0), None
 
     def observe(self, image: np.ndarray) -> ServoObs:
         """The observation (B = 1) of a new frame."""
@@ -58,5 +79,6 @@ class ImageObserver:
             self._hist = np.repeat(x[None], self.n_obs, axis=0)
         x = np.where(valid[:, None], x, self._hist[-1])
         self._hist = np.concatenate([self._hist[1:], x[None]])
-        return ServoObs(current=self._hist[None].copy(), desired=self.desired[None].copy(),
-                        valid=valid[None])  # fmt: skip
+        return ServoObs(
+            current=self._hist[None].copy(), desired=self.desired[None].copy(), valid=valid[None]
+        )

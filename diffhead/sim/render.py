@@ -41,12 +41,14 @@ def projection_matrix(camera: Camera, near: float = 0.01, far: float = 100.0) ->
     """
     w, h = camera.width, camera.height
     cx, cy = camera.cx, camera.cy + 1.0
-    return np.array([
-        [2 * camera.fx / w, 0.0, 1.0 - 2 * cx / w, 0.0],
-        [0.0, 2 * camera.fy / h, 2 * cy / h - 1.0, 0.0],
-        [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
-        [0.0, 0.0, -1.0, 0.0],
-    ])
+    return np.array(
+        [
+            [2 * camera.fx / w, 0.0, 1.0 - 2 * cx / w, 0.0],
+            [0.0, 2 * camera.fy / h, 2 * cy / h - 1.0, 0.0],
+            [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
+            [0.0, 0.0, -1.0, 0.0],
+        ]
+    )
 
 
 def _gl_list(m: np.ndarray) -> list[float]:
@@ -66,13 +68,16 @@ class PyBulletScene:
     context manager. The texture PNG lives in a temporary directory only while it is loaded.
     """
 
-    def __init__(self, board: TagBoard, camera: Camera, *, border: float | None = None,
-                 supersample: int = 1) -> None:
+    def __init__(
+        self, board: TagBoard, camera: Camera, *, border: float | None = None, supersample: int = 1
+    ) -> None:
         if not (isinstance(supersample, int) and supersample >= 1):
             raise ValueError(f"supersample must be an int >= 1, got {supersample!r}")
         if not isinstance(board, TagBoard) or not isinstance(camera, Camera):
-            raise TypeError("PyBulletScene(board: TagBoard, camera: Camera), got "
-                            f"{type(board).__name__}, {type(camera).__name__}")
+            raise TypeError(
+                "PyBulletScene(board: TagBoard, camera: Camera), got "
+                f"{type(board).__name__}, {type(camera).__name__}"
+            )
         p = require("pybullet")
         cv2 = require("cv2")
         self.board, self.camera, self.supersample = board, camera, supersample
@@ -90,25 +95,41 @@ class PyBulletScene:
             # counter-clockwise seen from +z: (TL, BL, BR) and (TL, BR, TR)
             indices = np.stack([tl, bl, br, tl, br, tr], axis=1).ravel()
             shape = p.createVisualShape(
-                p.GEOM_MESH, vertices=vertices.tolist(), indices=indices.tolist(),
+                p.GEOM_MESH,
+                vertices=vertices.tolist(),
+                indices=indices.tolist(),
                 uvs=layout.uv(vertices[:, 0], vertices[:, 1]).tolist(),
-                normals=[[0.0, 0.0, 1.0]] * len(vertices), physicsClientId=self._client)
-            body = p.createMultiBody(baseMass=0, baseVisualShapeIndex=shape,
-                                     physicsClientId=self._client)
+                normals=[[0.0, 0.0, 1.0]] * len(vertices),
+                physicsClientId=self._client,
+            )
+            body = p.createMultiBody(
+                baseMass=0, baseVisualShapeIndex=shape, physicsClientId=self._client
+            )
             with tempfile.TemporaryDirectory(prefix="diffhead-board-") as tmp:
                 path = os.path.join(tmp, "board.png")
                 cv2.imwrite(path, cv2.cvtColor(layout.image, cv2.COLOR_GRAY2BGR))
                 texture = p.loadTexture(path, physicsClientId=self._client)
-            p.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1],
-                                physicsClientId=self._client)
+            p.changeVisualShape(
+                body,
+                -1,
+                textureUniqueId=texture,
+                rgbaColor=[1, 1, 1, 1],
+                physicsClientId=self._client,
+            )
         except Exception:
             p.disconnect(self._client)
             raise
         # the fine image's intrinsics: coarse pixel u spans [u - 1/2, u + 1/2], i.e. fine
         # pixel-centre coordinates [k (u - 1/2), k (u + 1/2)] - 1/2, centred on k (u + 1/2) - 1/2
         k = supersample
-        self._fine = Camera(camera.width * k, camera.height * k, camera.fx * k, camera.fy * k,
-                            (camera.cx + 0.5) * k - 0.5, (camera.cy + 0.5) * k - 0.5)
+        self._fine = Camera(
+            camera.width * k,
+            camera.height * k,
+            camera.fx * k,
+            camera.fy * k,
+            (camera.cx + 0.5) * k - 0.5,
+            (camera.cy + 0.5) * k - 0.5,
+        )
         self._projection = _gl_list(projection_matrix(self._fine))
 
     def render(self, T_wc: np.ndarray) -> np.ndarray:
@@ -122,10 +143,18 @@ class PyBulletScene:
         view = np.linalg.inv(opencv_to_opengl(T_wc))
         w, h = self._fine.width, self._fine.height
         _, _, rgba, _, _ = p.getCameraImage(
-            w, h, viewMatrix=_gl_list(view), projectionMatrix=self._projection,
-            renderer=p.ER_TINY_RENDERER, shadow=0, flags=p.ER_NO_SEGMENTATION_MASK,
-            lightAmbientCoeff=1.0, lightDiffuseCoeff=0.0, lightSpecularCoeff=0.0,
-            physicsClientId=self._client)
+            w,
+            h,
+            viewMatrix=_gl_list(view),
+            projectionMatrix=self._projection,
+            renderer=p.ER_TINY_RENDERER,
+            shadow=0,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            lightAmbientCoeff=1.0,
+            lightDiffuseCoeff=0.0,
+            lightSpecularCoeff=0.0,
+            physicsClientId=self._client,
+        )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3]
         if self.supersample == 1:
             return rgb.copy()

@@ -50,15 +50,17 @@ class TextureLayout:
         return np.stack([u, v], axis=-1)
 
 
-def _grid_lines(n: int, tag: int, gap: int, border: int, pitch: float, tag_size: float,
-                border_m: float) -> tuple[np.ndarray, np.ndarray]:
+def _grid_lines(
+    n: int, tag: int, gap: int, border: int, pitch: float, tag_size: float, border_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """World coordinates (increasing, centred) and texel offsets of one axis' grid lines."""
     centres = (np.arange(n) - (n - 1) / 2) * pitch
     edges = np.stack([centres - tag_size / 2, centres + tag_size / 2], axis=1).ravel()
     world = np.concatenate([[edges[0] - border_m], edges, [edges[-1] + border_m]])
     starts = border + np.arange(n) * (tag + gap)
-    texel = np.concatenate([[0], np.stack([starts, starts + tag], axis=1).ravel(),
-                            [starts[-1] + tag + border]])
+    texel = np.concatenate(
+        [[0], np.stack([starts, starts + tag], axis=1).ravel(), [starts[-1] + tag + border]]
+    )
     return world, texel.astype(np.float64)
 
 
@@ -79,8 +81,14 @@ def board_texture(board: TagBoard, *, border: float, texels_per_cell: int = 8) -
     per_metre = tag_px / board.tag_size
     gap_px = max(1, round(board.gap * per_metre)) if board.gap > 0 else 0
     border_px = max(1, round(border * per_metre))
-    lines = dict(tag=tag_px, gap=gap_px, border=border_px, pitch=board.pitch,
-                 tag_size=board.tag_size, border_m=border)
+    lines = dict(
+        tag=tag_px,
+        gap=gap_px,
+        border=border_px,
+        pitch=board.pitch,
+        tag_size=board.tag_size,
+        border_m=border,
+    )
     x_world, x_texel = _grid_lines(board.cols, **lines)
     y_up, y_texel = _grid_lines(board.rows, **lines)
     image = np.full((int(y_texel[-1]), int(x_texel[-1])), 255, dtype=np.uint8)
@@ -88,7 +96,14 @@ def board_texture(board: TagBoard, *, border: float, texels_per_cell: int = 8) -
     for k, tag_id in enumerate(board.ids):
         r, c = divmod(k, board.cols)  # row-major from the top-left, as TagBoard lays them out
         top, left = int(y_texel[1 + 2 * r]), int(x_texel[1 + 2 * c])
-        image[top:top + tag_px, left:left + tag_px] = cv2.aruco.generateImageMarker(
-            dictionary, tag_id, tag_px, borderBits=1)
-    return TextureLayout(image=image, x_world=x_world, x_texel=x_texel, y_world=y_up[::-1].copy(),
-                         y_texel=y_texel, texels_per_metre=per_metre)
+        image[top : top + tag_px, left : left + tag_px] = cv2.aruco.generateImageMarker(
+            dictionary, tag_id, tag_px, borderBits=1
+        )
+    return TextureLayout(
+        image=image,
+        x_world=x_world,
+        x_texel=x_texel,
+        y_world=y_up[::-1].copy(),
+        y_texel=y_texel,
+        texels_per_metre=per_metre,
+    )

@@ -7,8 +7,16 @@ from .config import TrainConfig
 from .learn import Learner
 from .trainer import Run, build_policy, train
 
-__all__ = ["Collector", "Learner", "ReplayBuffer", "Run", "TrainConfig", "build_policy",
-           "train", "transition_specs"]
+__all__ = [
+    "Collector",
+    "Learner",
+    "ReplayBuffer",
+    "Run",
+    "TrainConfig",
+    "build_policy",
+    "train",
+    "transition_specs",
+]
 from .sequence import SequenceConfig, SequenceRun, train_sequence  # noqa: E402
 
 __all__ += ["SequenceConfig", "SequenceRun", "train_sequence"]

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import io
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from diffhead.serialization import atomic_write
 
 
 class ReplayBuffer:
@@ -18,15 +22,18 @@ class ReplayBuffer:
         seed: seeds the sampling generator (`sample` is reproducible, also across `save/load`).
     """
 
-    def __init__(self, capacity: int, specs: dict[str, tuple[tuple[int, ...], str]],
-                 seed: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self, capacity: int, specs: dict[str, tuple[tuple[int, ...], str]], seed: int = 0
+    ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         if not specs:
             raise ValueError("specs must name at least one array")
         self.capacity = int(capacity)
-        self.specs = {k: (tuple(int(n) for n in shape), np.dtype(dtype).name)
-                      for k, (shape, dtype) in specs.items()}  # fmt: skip
+        self.specs = {
+            k: (tuple(int(n) for n in shape), np.dtype(dtype).name)
+            for k, (shape, dtype) in specs.items()
+        }
         self.data = {k: np.zeros((self.capacity, *s), dtype=d) for k, (s, d) in self.specs.items()}
         self.rng = np.random.default_rng(seed)
         self.size = 0  # filled slots
@@ -40,8 +47,9 @@ class ReplayBuffer:
         """Append a batch: every spec'd name -> array (n, *shape); n may exceed capacity."""
         missing = set(self.specs) - set(items)
         if missing:
-            raise KeyError(f"add() is missing {sorted(missing)}; the buffer holds "
-                           f"{sorted(self.specs)}")  # fmt: skip
+            raise KeyError(
+                f"add() is missing {sorted(missing)}; the buffer holds {sorted(self.specs)}"
+            )
         n = None
         for k, (shape, _) in self.specs.items():
             a = np.asarray(items[k])
@@ -68,33 +76,71 @@ class ReplayBuffer:
         """The transitions at slot indices `index` (all < len(self)) as torch tensors."""
         index = np.asarray(index)
         if index.size and (index.min() < 0 or index.max() >= self.size):
-            raise IndexError(f"indices must lie in [0, {self.size}), got "
-                             f"{index.min()}..{index.max()}")  # fmt: skip
+            raise IndexError(
+                f"indices must lie in [0, {self.size}), got {index.min()}..{index.max()}"
+            )
         return {k: torch.from_numpy(v[index]) for k, v in self.data.items()}
 
     # ---- resume -------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
-        """Write the filled slots, counters and generator state to one .npz (no pickle)."""
+        """Write the filled slots, counters and generator state to one .npz (no pickle),
+        replaced atomically (`atomic_write`)."""
         meta = np.array([self.capacity, self.size, self.cursor, self.added], dtype=np.int64)
         state = self.rng.bit_generator.state
-        rng = np.array([int(state["state"]["state"]), int(state["state"]["inc"]),
-                        int(state["has_uint32"]), int(state["uinteger"])], dtype=object)
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp.npz")  # written whole, then renamed
-        np.savez(tmp, _meta=meta, _rng=rng.astype(str),
-                 **{k: v[: self.size] for k, v in self.data.items()})  # fmt: skip
-        os.replace(tmp, path)
+        rng = np.array(
+            [
+                int(state["state"]["state"]),
+                int(state["state"]["inc"]),
+                int(state["has_uint32"]),
+                int(state["uinteger"]),
+            ],
+            dtype=object,
+        )
+        data = io.BytesIO()
+        np.savez(
+            data,
+            _meta=meta,
+            _rng=rng.astype(str),
+            **{k: v[: self.size] for k, v in self.data.items()},
+        )
+        atomic_write(path, data.getvalue())
 
     def load(self, path: str | os.PathLike) -> None:
-        """Restore what `save` wrote into this (identically specified) buffer."""
-        with np.load(Path(path), allow_pickle=False) as f:
-            capacity, size, cursor, added = (int(x) for x in f["_meta"])
-            if capacity != self.capacity or set(f.files) - {"_meta", "_rng"} != set(self.specs):
-                raise ValueError(f"{path} holds a different buffer (capacity {capacity}, "
-                                 f"arrays {sorted(set(f.files) - {'_meta', '_rng'})})")  # fmt: skip
-            for k in self.specs:
-                self.data[k][:size] = f[k]
-            s, inc, has, uint = (int(x) for x in f["_rng"])
+        """Restore what `save` wrote into this (identically specified) buffer.
+
+        Raises FileNotFoundError for a missing file and ValueError naming the file when it is
+        truncated, not an .npz, or holds another buffer (capacity, names, shapes, dtypes).
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"replay buffer file {path} is missing")
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{path}: not a readable replay buffer .npz ({err})") from err
+        names = set(arrays) - {"_meta", "_rng"}
+        if "_meta" not in arrays or "_rng" not in arrays or names != set(self.specs):
+            raise ValueError(
+                f"{path} holds a different buffer (arrays {sorted(names)}, this "
+                f"buffer holds {sorted(self.specs)})"
+            )
+        capacity, size, cursor, added = (int(x) for x in arrays["_meta"])
+        if capacity != self.capacity or not 0 <= size <= capacity or not 0 <= cursor < capacity:
+            raise ValueError(
+                f"{path} holds a different buffer (capacity {capacity}, size {size}, cursor "
+                f"{cursor}); this one has capacity {self.capacity}"
+            )
+        for k, (shape, dtype) in self.specs.items():
+            a = arrays[k]
+            if a.shape != (size, *shape) or a.dtype != np.dtype(dtype):
+                raise ValueError(
+                    f"{path}: array {k!r} is {a.dtype.name}{list(a.shape)}, "
+                    f"expected {dtype}{[size, *shape]}"
+                )
+        for k in self.specs:
+            self.data[k][:size] = arrays[k]
+        s, inc, has, uint = (int(x) for x in arrays["_rng"])
         self.size, self.cursor, self.added = size, cursor, added
         state = self.rng.bit_generator.state
         state["state"] = {"state": s, "inc": inc}

@@ -29,8 +29,14 @@ def transition_specs(n_obs: int, n_points: int, horizon: int) -> dict:
 
 
 def _frame(obs: ServoObs, expert: np.ndarray) -> dict[str, np.ndarray]:
-    return {"current": obs.current, "desired": obs.desired, "valid": obs.valid,
-            "pose": obs.pose, "points_star": obs.points_star, "expert": expert}  # fmt: skip
+    return {
+        "current": obs.current,
+        "desired": obs.desired,
+        "valid": obs.valid,
+        "pose": obs.pose,
+        "points_star": obs.points_star,
+        "expert": expert,
+    }
 
 
 class Collector:
@@ -48,8 +54,9 @@ class Collector:
     Episodes restart on feature loss, timeout, or success (TE < 1 mm and RE < 0.1 deg).
     """
 
-    def __init__(self, env, policy=None, *, horizon: int = 1, expert_fraction: float = 0.1,
-                 seed: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self, env, policy=None, *, horizon: int = 1, expert_fraction: float = 0.1, seed: int = 0
+    ) -> None:
         if not 0.0 <= expert_fraction <= 1.0:
             raise ValueError(f"expert_fraction must be in [0, 1], got {expert_fraction}")
         self.env, self.policy, self.horizon = env, policy, int(horizon)
@@ -62,7 +69,17 @@ class Collector:
         self.episodes = self.successes = self.feature_losses = 0
 
     def load_weights(self, state_dict: dict[str, torch.Tensor]) -> None:
-        """Take the learner's latest weights."""
+        """Take the learner's latest weights; NaN or inf weights raise FloatingPointError
+        (training diverged) rather than an error from deep inside the policy's decoder."""
+        bad = [
+            k
+            for k, v in state_dict.items()
+            if v.is_floating_point() and not bool(torch.isfinite(v).all())
+        ]
+        if bad:
+            raise FloatingPointError(
+                f"training diverged: the learner's weights hold NaN or inf ({', '.join(bad)})"
+            )
         self.policy.load_state_dict(state_dict)
 
     def collect(self, steps: int = 1) -> dict[str, np.ndarray]:

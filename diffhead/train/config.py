@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from diffhead._config import DictConfig
+from diffhead._config import DictConfig, check_fields
+from diffhead.adapters import DECODERS, ENCODERS
+from diffhead.sim.observation import check_observation
 from diffhead.sim.sampling import SAMPLING_SETS
 
-BACKBONES = ("corners",)
-HEADS = ("diffusion", "regression")
-OBJECTIVES = ("flow", "ddpm")
+OBJECTIVES = ("flow", "ddpm", "shortcut")
 
 
 @dataclass(frozen=True)
@@ -20,6 +20,13 @@ class TrainConfig(DictConfig):
     static: once, with the expert driving). Online, a gradient step is taken every
     `frames_per_update` frames after `warmup_frames`; static, `epochs` passes over the dataset.
     Evaluation during training uses `eval_seed` (a validation seed), never the tables' seed 0.
+    A checkpoint is committed every `checkpoint_every` frames, so a killed run that is rerun
+    loses at most that much work (a few minutes at the presets' budget on a CPU).
+    `observation` is what the student sees while collecting and validating (an observation
+    model name, `diffhead.sim.observation`); its labels always come from the true state.
+    `sampling`: one set ("A") or several mixed ("ABC": env i draws from the i-th set mod 3).
+    `init`: a checkpoint (path or shipped name) of the same architecture to start from
+    (fine-tuning; the frame budget counts only this run's frames).
     """
 
     backbone: str = "corners"
@@ -48,23 +55,50 @@ class TrainConfig(DictConfig):
     epochs: int = 10
     expert_fraction: float = 0.1
     buffer_capacity: int = 1_000_000
-    pixel_noise: float = 0.0
+    observation: str = "exact"
+    init: str | None = None
     sync_every: int = 10
     log_every: int = 20_000
     eval_every: int = 100_000
     eval_trials: int = 50
     eval_seed: int = 1
-    checkpoint_every: int = 250_000
+    checkpoint_every: int = 50_000
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name, valid in (("backbone", BACKBONES), ("head", HEADS), ("objective", OBJECTIVES)):
+        check_fields(self)  # types, finite floats, no fractional ints
+        for name in ("depth", "warmup_frames", "eval_seed", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"steps must be None or an int >= 1, got {self.steps}")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
+        for name, valid in (
+            ("backbone", ENCODERS.backbones("online")),
+            ("head", DECODERS.names("online")),
+            ("objective", OBJECTIVES),
+        ):
             if getattr(self, name) not in valid:
-                raise ValueError(f"unknown {name} {getattr(self, name)!r}; valid: "
-                                 f"{', '.join(valid)}")  # fmt: skip
-        for name in ("frames", "num_envs", "n_obs", "horizon", "width", "batch_size",
-                     "frames_per_update", "epochs", "buffer_capacity", "sync_every", "log_every",
-                     "eval_every", "eval_trials", "checkpoint_every"):  # fmt: skip
+                raise ValueError(
+                    f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(valid)}"
+                )
+        for name in (
+            "frames",
+            "num_envs",
+            "n_obs",
+            "horizon",
+            "width",
+            "batch_size",
+            "frames_per_update",
+            "epochs",
+            "buffer_capacity",
+            "sync_every",
+            "log_every",
+            "eval_every",
+            "eval_trials",
+            "checkpoint_every",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
@@ -78,13 +112,21 @@ class TrainConfig(DictConfig):
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.warmup_frames < 0 or (self.warmup_frames >= self.frames and not self.static):
             raise ValueError(f"warmup_frames must be in [0, frames), got {self.warmup_frames}")
-        if self.sampling not in SAMPLING_SETS:
-            raise ValueError(f"unknown sampling set {self.sampling!r}; valid: "
-                             f"{', '.join(SAMPLING_SETS)}")  # fmt: skip
+        if (
+            not isinstance(self.sampling, str)
+            or not self.sampling
+            or any(c not in SAMPLING_SETS for c in self.sampling)
+            or len(set(self.sampling)) != len(self.sampling)
+        ):
+            raise ValueError(
+                f"sampling must name sets of {', '.join(SAMPLING_SETS)} (one, or "
+                f"several mixed, e.g. 'ABC'), got {self.sampling!r}"
+            )
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ValueError(f"seed must be an int, got {self.seed!r}")
-        if not self.pixel_noise >= 0:
-            raise ValueError(f"pixel_noise must be a std >= 0 in pixels, got {self.pixel_noise}")
+        check_observation(self.observation)
+        if self.init is not None and not (isinstance(self.init, str) and self.init):
+            raise ValueError(f"init must be a checkpoint path or name, got {self.init!r}")
         if self.ema_decay is not None and not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1) or None, got {self.ema_decay}")
         if not isinstance(self.lr_warmup, int) or self.lr_warmup < 0:
@@ -96,3 +138,13 @@ class TrainConfig(DictConfig):
         if self.static:
             return max(1, self.epochs * self.frames // self.batch_size)
         return max(1, (self.frames - self.warmup_frames) // self.frames_per_update)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        """Strict, as every config; a run saved before observation models existed recorded
+        `pixel_noise` (std px, current corners only), read here as its nearest model."""
+        if "pixel_noise" in d:
+            d = dict(d)
+            noise = d.pop("pixel_noise")
+            d.setdefault("observation", f"gaussian:{noise:g}" if noise else "exact")
+        return super().from_dict(d)

@@ -27,9 +27,18 @@ class Learner:
             average never drags in the random initial weights.
     """
 
-    def __init__(self, policy: nn.Module, *, lr: float = 3e-4, weight_decay: float = 1e-6,
-                 warmup: int = 500, total_updates: int = 100_000, final_lr_ratio: float = 0.1,
-                 grad_clip: float = 1.0, ema_decay: float | None = 0.999) -> None:  # fmt: skip
+    def __init__(
+        self,
+        policy: nn.Module,
+        *,
+        lr: float = 3e-4,
+        weight_decay: float = 1e-6,
+        warmup: int = 500,
+        total_updates: int = 100_000,
+        final_lr_ratio: float = 0.1,
+        grad_clip: float = 1.0,
+        ema_decay: float | None = 0.999,
+    ) -> None:
         self.policy = policy
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=weight_decay)
         self.lr, self.warmup, self.total = lr, int(warmup), max(1, int(total_updates))
@@ -54,7 +63,14 @@ class Learner:
 
     def step(self, loss: torch.Tensor) -> float:
         """One gradient step on a loss the caller computed (e.g. over a truncated-BPTT window,
-        a scalar with a graph to this learner's policy); returns it."""
+        a scalar with a graph to this learner's policy); returns it. A NaN or inf loss raises
+        FloatingPointError (the run diverged) before it can reach the weights."""
+        if not bool(torch.isfinite(loss.detach()).all()):
+            raise FloatingPointError(
+                f"training diverged: the loss is {float(loss.detach())} at "
+                f"update {self.updates}; lower lr (now {self.lr}) or "
+                "grad_clip"
+            )
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr_at(self.updates)
         self.optimizer.zero_grad(set_to_none=True)
@@ -93,7 +109,7 @@ class Learner:
         from diffhead.serialization import load_state_dict_strict
 
         def part(prefix: str) -> dict[str, torch.Tensor]:
-            return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+            return {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
 
         load_state_dict_strict(self.policy, part("policy."))
         if self.ema is not None:

@@ -1,7 +1,10 @@
 """The training presets that produce the shipped checkpoints (`diffhead train --preset NAME`).
 
-All five share one budget (frames, updates, envs, network size) so that Table I compares the
-heads and the inputs at an equal training budget; only the head and the input change.
+All share one budget (frames, updates, envs, network size) so that Table I compares the heads
+and the inputs at an equal training budget; only the head, the input and the observation model
+change. The shipped `diffusionvs`, `regression`, `diffusionvs-pose` and `regression-pose`
+are trained in two stages, the same for every pair: the `-exact` preset, then `NOISE_AWARE`
+fine-tuning from it.
 """
 
 from __future__ import annotations
@@ -11,12 +14,38 @@ from .config import TrainConfig
 _BASE = TrainConfig(frames=600_000, num_envs=128, frames_per_update=32, eval_every=100_000)
 
 PRESETS: dict[str, TrainConfig] = {
-    "diffusionvs": _BASE,
+    "diffusionvs-exact": _BASE,
     "diffusionvs-ddpm": _BASE.replace(objective="ddpm"),
-    "regression": _BASE.replace(head="regression"),
-    "diffusionvs-pose": _BASE.replace(with_pose=True),
-    "regression-pose": _BASE.replace(head="regression", with_pose=True),
+    "regression-exact": _BASE.replace(head="regression"),
+    "diffusionvs-pose-exact": _BASE.replace(with_pose=True),
+    "regression-pose-exact": _BASE.replace(head="regression", with_pose=True),
 }
+"""Stage 1: noise-free training on exact corners, a receding horizon of n_act = 4."""
+
+NOISE_AWARE = _BASE.replace(frames=400_000, observation="detector", n_act=1)
+"""Stage 2 of the shipped policies: fine-tune a stage-1 checkpoint acting on the calibrated
+`detector` observations (the goal corners too), labels from the true state, replanning every
+control step (n_act = 1): executing several actions of a chunk open-loop acts on one noisy
+frame for several steps."""
+
+PRESETS.update(
+    {
+        "diffusionvs": NOISE_AWARE.replace(init="diffusionvs-exact"),
+        "regression": NOISE_AWARE.replace(head="regression", init="regression-exact"),
+        "diffusionvs-pose": NOISE_AWARE.replace(with_pose=True, init="diffusionvs-pose-exact"),
+        "regression-pose": NOISE_AWARE.replace(
+            head="regression", with_pose=True, init="regression-pose-exact"
+        ),
+        "diffusionvs-abc": NOISE_AWARE.replace(
+            sampling="ABC", frames=600_000, init="diffusionvs-exact"
+        ),
+        "regression-abc": NOISE_AWARE.replace(
+            head="regression", sampling="ABC", frames=600_000, init="regression-exact"
+        ),
+    }
+)
+"""The `-abc` pair is stage 2 on Sets A, B and C mixed (a third of the envs each), for Sets B
+and C, which Set-A training does not carry over to."""
 
 
 def preset(name: str) -> TrainConfig:

@@ -1,0 +1,52 @@
+"""The board's pose from its detected corners (OpenCV `solvePnP`), for image-only controllers.
+
+Works on normalized coordinates x = K^-1 [u, v, 1], so the intrinsics are the identity and no
+camera object is needed. Needs the `sim` extra (OpenCV).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from diffhead._extras import require
+
+
+def board_poses(
+    x: np.ndarray, valid: np.ndarray, corners: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The board's pose in each env's camera from one view.
+
+    x: (B, N, 2) normalized corners; valid: (B, N) bool; corners: (N, 3) the board's corners
+    in its own frame (z = 0 plane, metres). The pose is solved with planar IPPE on every valid
+    corner (at least 4), then refined by Levenberg-Marquardt on the reprojection error.
+    Returns T_cb (B, 4, 4) (board frame -> camera frame; identity where unsolved) and
+    solved (B,) bool.
+    """
+    cv2 = require("cv2")
+    B = valid.shape[0]
+    T_cb, solved = np.tile(np.eye(4), (B, 1, 1)), np.zeros(B, dtype=bool)
+    eye, no_dist = np.eye(3), np.zeros(4)
+    for b in range(B):
+        m = np.asarray(valid[b], dtype=bool)
+        if m.sum() < 4:
+            continue
+        obj = np.ascontiguousarray(corners[m], dtype=np.float64)
+        img = np.ascontiguousarray(x[b, m], dtype=np.float64)
+        ok, rvec, tvec = cv2.solvePnP(obj, img, eye, no_dist, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            continue
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, eye, no_dist, rvec, tvec)
+        R, _ = cv2.Rodrigues(rvec)
+        if np.all(np.isfinite(R)) and np.all(np.isfinite(tvec)) and tvec[2, 0] > 0:
+            T_cb[b, :3, :3], T_cb[b, :3, 3], solved[b] = R, tvec[:, 0], True
+    return T_cb, solved
+
+
+def board_points(
+    x: np.ndarray, valid: np.ndarray, corners: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Estimated camera-frame board corners P_hat (B, N, 3) (metres; zeros where unsolved) and
+    solved (B,) bool, from `board_poses` on the same arguments."""
+    T_cb, solved = board_poses(x, valid, corners)
+    P_hat = corners @ np.swapaxes(T_cb[:, :3, :3], 1, 2) + T_cb[:, None, :3, 3]
+    return np.where(solved[:, None, None], P_hat, 0.0), solved

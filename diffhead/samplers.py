@@ -1,0 +1,158 @@
+"""The samplers of the diffusion heads, as one table: name -> objective, default steps, check, run.
+
+`HeadConfig` validates `sampler` and `steps` against this table and `DiffusionHead.sample` runs
+the entry, so a new sampler is one `Sampler` entry here (plus its objective's training loss in
+`DiffusionHead.loss` when the objective is new). The first entry of an objective is its default.
+
+    name        objective   default steps        steps accepted
+    "euler"     flow        4                    any int >= 1
+    "ddim"      ddpm        10                   1 .. num_train_steps
+    "ddpm"      ddpm        num_train_steps      exactly num_train_steps (ancestral, noisy)
+    "shortcut"  shortcut    SHORTCUT_STEPS       powers of two up to 2^SHORTCUT_LEVELS
+
+Every `run(head, cond (B, C), z (B, H*D), steps, generator) -> (B, H*D)` takes the initial noise
+z already scaled by the temperature and returns the unclipped final sample; only the "ddpm" entry
+draws more noise (from `generator`). A run is a fixed, unrolled sequence of tensor ops for a
+given `steps`, so it can be traced for the compiled and exported paths (`stochastic` entries
+excepted: their per-step noise would be frozen into the trace).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+
+from diffhead.schedules import (
+    StepCoefficients,
+    check_ddim_steps,
+    ddpm_denoise,
+    euler_integrate,
+    flow_times,
+)
+
+if TYPE_CHECKING:
+    from diffhead.heads import DiffusionHead
+
+SHORTCUT_LEVELS = 7  # step sizes d = 1, 1/2, ..., 1/2^7; the finest one is flow matching (d = 0)
+SHORTCUT_STEPS = 2  # default steps of a shortcut head (see benchmarks/bimodal.py)
+
+Run = Callable[
+    ["DiffusionHead", torch.Tensor, torch.Tensor, int, "torch.Generator | None"], torch.Tensor
+]
+
+
+@dataclass(frozen=True)
+class Sampler:
+    """One row of the sampler table.
+
+    Attributes:
+        objective: the training objective whose heads this sampler can run.
+        default_steps: num_train_steps -> the steps used when none are given.
+        check: (steps, num_train_steps) -> None, or a ValueError saying what is accepted.
+        run: (head, cond (B, C), z (B, H*D), steps, generator) -> final sample (B, H*D).
+        stochastic: True when `run` draws noise after the initial z (cannot be traced).
+    """
+
+    objective: str
+    default_steps: Callable[[int], int]
+    check: Callable[[object, int], None]
+    run: Run
+    stochastic: bool = False
+
+
+def check_int_steps(steps: object, num_train_steps: int) -> None:
+    """Any int >= 1 (Euler integration of a flow)."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+
+
+def check_all_steps(steps: object, num_train_steps: int) -> None:
+    """Exactly num_train_steps (the ancestral DDPM chain visits every step)."""
+    check_int_steps(steps, num_train_steps)
+    if steps != num_train_steps:
+        raise ValueError(
+            f"the ddpm sampler runs all num_train_steps={num_train_steps} steps, got steps={steps}"
+        )
+
+
+def check_shortcut_steps(steps: object, num_train_steps: int) -> None:
+    """A power of two in [1, 2^SHORTCUT_LEVELS]: the step sizes a shortcut head was trained on."""
+    check_int_steps(steps, num_train_steps)
+    if steps > 2**SHORTCUT_LEVELS or steps & (steps - 1):
+        valid = ", ".join(str(2**i) for i in range(SHORTCUT_LEVELS + 1))
+        raise ValueError(f"shortcut steps must be a power of two; valid: {valid}, got {steps}")
+
+
+def shortcut_step_code(steps: int) -> float:
+    """The step size d a shortcut head is told for `steps` equal steps: 1 / steps, except that
+    the finest level, 2^-SHORTCUT_LEVELS, is the flow-matching velocity (d = 0)."""
+    return 0.0 if steps == 2**SHORTCUT_LEVELS else 1.0 / steps
+
+
+def _velocity(head: DiffusionHead, c, w, temb, steps: int):
+    """dz/dt at step i of a `steps`-step grid t_i = i / steps, from the denoiser's output:
+    the clean-action prediction x_hat gives v = (x_hat - z) / (1 - t_i) ("data"), a velocity
+    prediction is v itself ("velocity")."""
+    den = head.denoiser
+    if head.config.prediction == "data":
+
+        def velocity(z: torch.Tensor, i: int) -> torch.Tensor:
+            return (den.step(z, c, w, temb[i]) - z).mul_(steps / (steps - i))
+
+    else:
+
+        def velocity(z: torch.Tensor, i: int) -> torch.Tensor:
+            return den.step(z, c, w, temb[i])
+
+    return velocity
+
+
+def run_euler(head: DiffusionHead, cond, z, steps: int, generator=None) -> torch.Tensor:
+    """Flow matching: Euler steps of dz/dt = v(z, t) from t = 0 (noise) to t = 1 (data)."""
+    t = flow_times(steps).to(cond.device, cond.dtype)
+    c, w, temb = head.denoiser.prepare(cond, t)
+    return euler_integrate(_velocity(head, c, w, temb, steps), z, steps)
+
+
+def run_shortcut(head: DiffusionHead, cond, z, steps: int, generator=None) -> torch.Tensor:
+    """Shortcut model: Euler steps of size d = 1 / steps with the denoiser told d, so that each
+    step follows the average velocity over [t, t + d] it was trained to (self-consistency)."""
+    t = flow_times(steps).to(cond.device, cond.dtype)
+    d = torch.full_like(t, shortcut_step_code(steps))
+    c, w, temb = head.denoiser.prepare(cond, t, d)
+    return euler_integrate(_velocity(head, c, w, temb, steps), z, steps)
+
+
+def _run_chain(head: DiffusionHead, cond, z, coef: StepCoefficients, noise) -> torch.Tensor:
+    t = torch.tensor(coef.k, dtype=z.dtype, device=z.device) / head.config.num_train_steps
+    den = head.denoiser
+    c, w, temb = den.prepare(cond, t)
+    x0_model = head.config.prediction == "data"
+    return ddpm_denoise(lambda a, i: den.step(a, c, w, temb[i]), z, coef, noise, x0_model=x0_model)
+
+
+def run_ddim(head: DiffusionHead, cond, z, steps: int, generator=None) -> torch.Tensor:
+    """DDIM (eta = 0, trailing spacing) on the head's cosine schedule; x0_hat clipped per step."""
+    return _run_chain(head, cond, z, head.schedule.ddim_coefficients(steps), None)
+
+
+def run_ddpm(head: DiffusionHead, cond, z, steps: int, generator=None) -> torch.Tensor:
+    """The ancestral DDPM chain over all K steps, fresh N(0, I) noise from `generator` per step."""
+    noise = torch.randn((steps, *z.shape), generator=generator, dtype=z.dtype, device=z.device)
+    return _run_chain(head, cond, z, head.schedule.ddpm_coefficients(), noise)
+
+
+SAMPLERS: dict[str, Sampler] = {
+    "euler": Sampler("flow", lambda k: 4, check_int_steps, run_euler),
+    "ddim": Sampler("ddpm", lambda k: 10, check_ddim_steps, run_ddim),
+    "ddpm": Sampler("ddpm", lambda k: k, check_all_steps, run_ddpm, stochastic=True),
+    "shortcut": Sampler("shortcut", lambda k: SHORTCUT_STEPS, check_shortcut_steps, run_shortcut),
+}
+
+
+def samplers_of(objective: str) -> tuple[str, ...]:
+    """The sampler names an objective can use, its default first."""
+    return tuple(name for name, s in SAMPLERS.items() if s.objective == objective)

@@ -1,0 +1,116 @@
+"""ONNX export and `OnnxPolicy`: the same twists as the torch policy for the same noise, in
+onnxruntime, and clear errors for a file that does not match or a missing extra."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from diffhead.adapters import DiffusionDecoder, RegressionDecoder, ServoPolicy
+from diffhead.adapters.deploy import OnnxPolicy, export_onnx
+from diffhead.backbones import CornerEncoder
+from diffhead.heads import DiffusionHead, RegressionHead
+from diffhead.sim import ServoEnv
+
+pytest.importorskip("onnxruntime")
+
+
+def _policy(objective: str = "flow", with_pose: bool = False, seed: int = 0) -> ServoPolicy:
+    torch.manual_seed(seed)
+    enc = CornerEncoder(with_pose=with_pose)
+    if objective == "regression":
+        dec = RegressionDecoder(RegressionHead(enc.feature_dim, horizon=4, width=32, depth=1))
+    else:
+        head = DiffusionHead(enc.feature_dim, horizon=4, objective=objective, width=32, depth=1)
+        dec = DiffusionDecoder(head)
+    return ServoPolicy(enc, dec, n_act=2, seed=seed)
+
+
+def _rollout(policy, b: int = 3, steps: int = 5, reset_at: int | None = None) -> np.ndarray:
+    env = ServoEnv(b, "A", seed=4)
+    obs = env.reset()
+    policy.reset()
+    out = []
+    for k in range(steps):
+        if k == reset_at:
+            policy.reset(np.arange(b) == 1)
+        twist = policy.act(obs)
+        out.append(twist)
+        obs, _ = env.step(twist)
+    return np.stack(out)
+
+
+@pytest.mark.parametrize(
+    ("objective", "with_pose"),
+    [("flow", False), ("ddpm", False), ("shortcut", False), ("regression", True)],
+)
+def test_onnx_policy_gives_the_torch_twists_for_the_same_noise(tmp_path, objective, with_pose):
+    policy = _policy(objective, with_pose)
+    path = policy.export_onnx(tmp_path / "p.onnx")
+    onnx_policy = OnnxPolicy(path, expect=policy)
+    np.testing.assert_allclose(
+        _rollout(onnx_policy, reset_at=2), _rollout(policy, reset_at=2), atol=1e-5, rtol=0
+    )
+
+
+def test_a_file_from_another_policy_or_sampling_plan_is_refused(tmp_path):
+    policy = _policy()
+    path = export_onnx(policy, tmp_path / "p.onnx")
+    retrained = _policy()
+    with torch.no_grad():
+        retrained.decoder.head.denoiser.body.out.bias.add_(1e-3)
+    with pytest.raises(
+        ValueError, match=r"exported from another policy \(mismatch in: weights_sha256\)"
+    ):
+        OnnxPolicy(path, expect=retrained)
+    with pytest.raises(ValueError, match="mismatch in: policy, weights_sha256"):
+        OnnxPolicy(path, expect=_policy(seed=1))
+    other = _policy()
+    other.decoder.sampling = {"steps": 2}
+    with pytest.raises(ValueError, match=r"mismatch in: plan\)"):
+        OnnxPolicy(path, expect=other)
+
+
+def test_a_file_without_the_export_metadata_is_refused(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    path = export_onnx(_policy(), tmp_path / "p.onnx")
+    model = onnx.load(str(path))
+    for entry in model.metadata_props:
+        if entry.key == "diffhead.format":
+            entry.value = "diffhead.onnx/0"
+    onnx.save(model, str(path))
+    with pytest.raises(
+        ValueError,
+        match=r"not a diffhead.onnx/1 policy export \(format "
+        r"'diffhead.onnx/0'\)",
+    ):
+        OnnxPolicy(path)
+
+
+def test_export_refuses_a_recurrent_encoder_and_per_step_noise(tmp_path):
+    policy = _policy("ddpm")
+    policy.decoder.sampling = {"sampler": "ddpm"}
+    with pytest.raises(ValueError, match="draws noise at every step"):
+        policy.export_onnx(tmp_path / "p.onnx")
+    graph = ServoPolicy.load("graphdiffvs")
+    with pytest.raises(ValueError, match="stateless corner encoder, not GraphVSEncoder"):
+        graph.export_onnx(tmp_path / "g.onnx")
+
+
+def test_a_missing_onnxruntime_names_the_deploy_extra(tmp_path, monkeypatch):
+    path = export_onnx(_policy(), tmp_path / "p.onnx")
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # what an absent package raises
+    with pytest.raises(ImportError, match=r"pip install 'diffhead\[deploy\]'"):
+        OnnxPolicy(path)
+
+
+def test_onnx_policy_checks_its_observations(tmp_path):
+    onnx_policy = OnnxPolicy(export_onnx(_policy(), tmp_path / "p.onnx"))
+    with pytest.raises(TypeError, match="needs a ServoObs"):
+        onnx_policy.act(np.zeros((1, 4, 2)))
+    obs = ServoEnv(2, "A", seed=0, n_obs=2).reset()
+    with pytest.raises(ValueError, match="n_obs=1 frames of 4 points, got 2 of 4"):
+        onnx_policy.act(obs)
