@@ -181,7 +181,10 @@ class OnnxPolicy:
             )
 
     def reset(self, mask: np.ndarray | None = None) -> None:
-        """Start new episodes: all (mask None, the noise generator reseeded) or mask[i] True."""
+        """Start new episodes: all (mask None, the noise generator reseeded) or mask[i] True.
+
+        As `ServoPolicy.reset`: only `reset()` lets the next act() bring another batch size.
+        """
         if mask is None or self._queue.next is None:
             self._queue.clear()
             if mask is None:
@@ -190,7 +193,8 @@ class OnnxPolicy:
         self._queue.expire(np.asarray(mask))
 
     def act(self, obs: ServoObs) -> np.ndarray:
-        """Twists (B, 6) float64 in the camera frame (m/s, rad/s), as `ServoPolicy.act`."""
+        """Twists (B, 6) float64 in the camera frame (m/s, rad/s), as `ServoPolicy.act`
+        (ValueError for a batch size other than the running episodes': `reset()` first)."""
         if not isinstance(obs, ServoObs):
             raise TypeError(f"act() needs a ServoObs, got {type(obs).__name__}")
         obs.validate()

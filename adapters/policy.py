@@ -63,12 +63,24 @@ class ActionQueue:
         self.twists = self.next = None
 
     def start(self, batch: int) -> bool:
-        """Make room for `batch` envs; True when the queue was (re)allocated (a new batch)."""
-        if self.next is not None and self.next.shape[0] == batch:
-            return False
-        self.twists = np.zeros((batch, self.n_act, 6))
-        self.next = np.full(batch, self.n_act)
-        return True
+        """Make room for `batch` envs; True when the queue was allocated (the first act()
+        after `clear`).
+
+        Raises ValueError when the queue holds plans for another number of envs: silently
+        reallocating would drop every env's plan (and a policy's recurrent state) mid-episode,
+        so a new batch size needs an explicit `reset()` (which clears the queue) first.
+        """
+        if self.next is None:
+            self.twists = np.zeros((batch, self.n_act, 6))
+            self.next = np.full(batch, self.n_act)
+            return True
+        if self.next.shape[0] != batch:
+            raise ValueError(
+                f"act() got a batch of {batch} envs, but the running episodes are "
+                f"{self.next.shape[0]} envs; call reset() first to start episodes with "
+                "another batch size"
+            )
+        return False
 
     def expire(self, mask: np.ndarray) -> None:
         """Drop the plans of the envs in `mask` (B,) bool (they replan at their next step)."""
@@ -171,7 +183,11 @@ class ServoPolicy(nn.Module):
 
     # ---- the policy interface -------------------------------------------------------------
     def reset(self, mask: np.ndarray | None = None) -> None:
-        """Start new episodes: all (mask None) or those with mask[i] True (B,) bool."""
+        """Start new episodes: all (mask None) or those with mask[i] True (B,) bool.
+
+        `reset()` (no mask) also frees the batch size: the next act() may bring any number
+        of envs, whereas act() between resets refuses a batch of another size (ValueError).
+        """
         if mask is None or self._queue.next is None:
             self._queue.clear()
             self._state = None
@@ -297,6 +313,8 @@ class ServoPolicy(nn.Module):
         """Imitation loss on a batch of observation tensors plus "expert" twists (B, H, 6)."""
         if "expert" not in batch:
             raise KeyError("the batch needs 'expert' twist chunks (B, H, 6)")
+        if len(batch["expert"]) == 0:  # every decoder's mean over B would be a silent NaN
+            raise ValueError("a loss needs a batch of at least one sample, got an empty batch")
         feature, _ = self.encoder(batch, None)
         target = batch["expert"] / self.encoder.twist_scale(batch)[:, None, :]
         return self.decoder.loss(feature, target.to(feature.dtype))
@@ -334,20 +352,39 @@ class ServoPolicy(nn.Module):
     def load(cls, name_or_path: str | os.PathLike) -> ServoPolicy:
         """Load a checkpoint by path, or a shipped one by name (`shipped_checkpoints()`).
 
+        A bare name (a str with no path separator, e.g. "regression") that names a shipped
+        checkpoint always loads the shipped one, so a stray `./regression.json` in the current
+        folder cannot shadow it; to load that file, give a path ("./regression",
+        `Path("regression")` or "regression.json"). Anything else is a path.
         Weights must match the rebuilt network exactly (no missing, extra or reshaped keys).
         """
-        weights, _ = checkpoint_paths(name_or_path)
-        if not weights.is_file():
-            shipped = shipped_checkpoints()
-            if str(name_or_path) not in shipped:
+        shipped_name = _shipped_name(name_or_path)
+        if shipped_name is not None:
+            folder = resources.files("diffhead") / "checkpoints"
+            name_or_path = Path(str(folder / shipped_name))
+        else:
+            weights, _ = checkpoint_paths(name_or_path)
+            if not weights.is_file():
+                shipped = shipped_checkpoints()
                 raise FileNotFoundError(
                     f"no checkpoint at {weights} and no shipped checkpoint named "
                     f"{str(name_or_path)!r}; shipped: {', '.join(shipped) or 'none'}"
                 )
-            folder = resources.files("diffhead") / "checkpoints"
-            name_or_path = Path(str(folder / str(name_or_path)))
         tensors, cfg = load_checkpoint(name_or_path)
         policy = cls.from_config(cfg)
         load_state_dict_strict(policy, tensors)
         policy.name = Path(str(name_or_path)).name  # for repr and reports; not saved
         return policy.eval()
+
+
+def _shipped_name(name_or_path: str | os.PathLike) -> str | None:
+    """The shipped checkpoint `ServoPolicy.load(name_or_path)` means, or None for a path.
+
+    Only a plain str without a path separator can name a shipped checkpoint: a Path object
+    or a string such as "./regression" is the caller saying "this file".
+    """
+    if not isinstance(name_or_path, str):
+        return None
+    if any(sep and sep in name_or_path for sep in ("/", os.sep, os.altsep)):
+        return None
+    return name_or_path if name_or_path in shipped_checkpoints() else None

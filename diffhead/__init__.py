@@ -10,7 +10,7 @@ from diffhead.obs import ServoObs
 from diffhead.schedules import CosineSchedule
 from diffhead.serialization import load_checkpoint, load_state_dict_strict, save_checkpoint
 
-__version__ = "0.1.0"
+__version__ = "0.2.0.dev0"
 
 __all__ = [
     "ActionHead",

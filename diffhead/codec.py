@@ -14,6 +14,11 @@ zero speed, so a clipped sample commands a true stop (the speed jump is m_min, 1
 A magnitude-code of exactly +1 decodes to exactly m_max. A zero vector encodes to a zero direction
 part (no NaN); decode renormalizes each direction part to unit length, and a direction part of
 norm below 1e-12 decodes to zero motion.
+
+Range: the codec computes in float32 or float64 (float16 / bfloat16 are refused: the 1e-12
+direction threshold underflows to 0 there and a zero direction would decode to NaN), and m_max
+must be a float32 number. A finite twist whose squared norm overflows (|v| near 2e19 m/s in
+float32) is still a speed above m_max: it encodes to its direction and code +1, never a stop.
 """
 
 from __future__ import annotations
@@ -26,6 +31,17 @@ import torch
 import torch.nn.functional as F
 
 _TINY_DIRECTION = 1e-12  # a decoded direction part shorter than this commands no motion
+_FLOAT32_MAX = float(torch.finfo(torch.float32).max)  # m_max must survive a float32 cast
+_DTYPES = (torch.float32, torch.float64)  # see the module docstring for float16
+
+
+def _norm_and_scale(parts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(|parts / s|, s) per 3-vector of `parts` (..., 2, 3), both (..., 2): s = 1 except where
+    |parts| overflows to inf, where s is the part's largest |entry|, so that direction = parts /
+    s / |parts / s| stays a unit vector (bit-identical to the plain norm everywhere else)."""
+    norm = torch.linalg.vector_norm(parts, dim=-1)
+    scale = torch.where(torch.isinf(norm), parts.abs().amax(dim=-1), 1.0)
+    return torch.linalg.vector_norm(parts / scale.unsqueeze(-1), dim=-1), scale
 
 
 def softplus_inv(m: torch.Tensor) -> torch.Tensor:
@@ -71,6 +87,11 @@ class VelocityCodec:
                     f"need 0 < m_min < m_max < inf per part, got m_min={self.m_min}, "
                     f"m_max={self.m_max}"
                 )
+            if hi > _FLOAT32_MAX:  # else m_max is inf in float32 and every twist a stop
+                raise ValueError(
+                    f"m_max must be at most {_FLOAT32_MAX:.4g} (the largest float32, the "
+                    f"codec's working precision), got m_max={self.m_max}"
+                )
         # l bounds in float64: l = m + log(-expm1(-m)).
         self.l_min = tuple(m + math.log(-math.expm1(-m)) for m in self.m_min)
         self.l_max = tuple(m + math.log(-math.expm1(-m)) for m in self.m_max)
@@ -110,11 +131,14 @@ class VelocityCodec:
         """twist (..., 6) = (v, w) -> action (..., 8) = [v/|v|, w/|w|, n(l_v), n(l_w)]."""
         xi, to_numpy = _as_tensor("twist", twist, self.twist_dim)
         vw = xi.unflatten(-1, (2, 3))  # (..., 2, 3): the v and w parts
-        norm = torch.linalg.vector_norm(vw, dim=-1)  # (..., 2)
+        norm, scale = _norm_and_scale(vw)  # (..., 2): |vw| = norm * scale
+        vw = vw / scale.unsqueeze(-1)
         direction = vw / torch.where(norm > 0, norm, torch.ones_like(norm)).unsqueeze(-1)
+        norm = norm * scale  # inf where |vw| overflows: clamped to m_max below
         m_min, m_max, l_min, l_max, _ = self._bounds(xi)
         m = torch.minimum(torch.maximum(norm, m_min), m_max)
-        code = 2.0 * (softplus_inv(m) - l_min) / (l_max - l_min) - 1.0
+        # (x / span) * 2, not 2 x / span: the same bits, without overflow for m_max near 3e38
+        code = (softplus_inv(m) - l_min) / (l_max - l_min) * 2.0 - 1.0
         code = torch.where(norm <= m_min, -1.0, torch.where(norm >= m_max, 1.0, code))
         action = torch.cat([direction.flatten(-2), code.clamp(-1.0, 1.0)], dim=-1)
         return action.numpy() if to_numpy else action
@@ -122,6 +146,11 @@ class VelocityCodec:
     def decode(self, action: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """action (..., 8) -> twist (..., 6); codes clamped to [-1, 1], directions renormalized."""
         a, to_numpy = _as_tensor("action", action, self.action_dim)
+        # direction parts so large that their norm overflows are scaled down first (a no-op
+        # for every other input, e.g. the heads' samples in [-1, 1], so decode_tensor skips it)
+        parts = a[..., :6].unflatten(-1, (2, 3))
+        _, scale = _norm_and_scale(parts)
+        a = torch.cat([(parts / scale.unsqueeze(-1)).flatten(-2), a[..., 6:]], dim=-1)
         twist = self.decode_tensor(a)
         return twist.numpy() if to_numpy else twist
 
@@ -161,6 +190,11 @@ def _as_tensor(name: str, x: torch.Tensor | np.ndarray, last: int) -> tuple[torc
         )
     if not x.is_floating_point():
         raise TypeError(f"{name} must be floating, got {x.dtype}")
+    if x.dtype not in _DTYPES:
+        raise TypeError(
+            f"{name} must be float32 or float64, got {x.dtype} (in half precision the "
+            "codec's thresholds underflow); cast it with .float()"
+        )
     if x.dim() == 0 or x.shape[-1] != last:
         raise ValueError(f"{name} must have shape (..., {last}), got {tuple(x.shape)}")
     if not bool(torch.isfinite(x).all()):

@@ -177,6 +177,10 @@ class ActionHead(nn.Module, ABC):
         return cond.to(self.dtype)
 
     def _check_action(self, action: torch.Tensor, batch: int) -> torch.Tensor:
+        """The loss's action targets (batch, H, D), flattened to (batch, H*D); an empty batch
+        is refused (its mean squared error would be a silent NaN)."""
+        if batch == 0:
+            raise ValueError("a loss needs a batch of at least one sample, got an empty batch")
         action = check_tensor("action", action, (batch, self.horizon, self.action_dim))
         return action.to(self.dtype).flatten(1)
 
@@ -432,9 +436,16 @@ class DiffusionHead(ActionHead):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """The sampler run from a given initial state: cond (B, C), z (B, H*D) -> (B, H, D),
-        clipped to [-1, 1]. A fixed op sequence for deterministic samplers (traceable)."""
+        clipped to [-1, 1]. A fixed op sequence for deterministic samplers (traceable).
+
+        NaN entries (a condition so large that the network's activations overflow) come back
+        as 0 and infinities as +-1, so the result is in [-1, 1] for every finite cond."""
         z = SAMPLERS[sampler].run(self, cond, z, steps, generator)
-        return z.clamp_(-1.0, 1.0).view(cond.shape[0], self.config.horizon, self.config.action_dim)
+        return (
+            z.nan_to_num_(0.0, 1.0, -1.0)
+            .clamp_(-1.0, 1.0)
+            .view(cond.shape[0], self.config.horizon, self.config.action_dim)
+        )
 
 
 class RegressionHead(ActionHead):
@@ -486,8 +497,9 @@ class RegressionHead(ActionHead):
 
     @torch.no_grad()
     def draw(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """`sample` without input checks, for callers that validated cond (B, C)."""
-        pred = self.trunk(cond).clamp_(-1.0, 1.0)
+        """`sample` without input checks, for callers that validated cond (B, C); NaN
+        predictions (overflowing activations) come back as 0, as in `DiffusionHead.denoise`."""
+        pred = self.trunk(cond).nan_to_num_(0.0, 1.0, -1.0).clamp_(-1.0, 1.0)
         return pred.view(cond.shape[0], self.horizon, self.action_dim)
 
 

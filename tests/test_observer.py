@@ -51,6 +51,26 @@ def test_a_frame_without_the_tag_is_marked_invalid(scene):
         observer.set_goal(scene.render(away))
 
 
+def test_points_never_seen_are_zero_and_seen_ones_keep_their_last_position(scene):
+    """The documented 0 for undetected points: a first frame without the tag must not fill the
+    history with the normalized pixel (0, 0) = (-cx/fx, -cy/fy)."""
+    camera, board = Camera(), TagBoard()
+    ep = episodes("A", 1, seed=4)
+    observer = ImageObserver(camera, board, n_obs=2)
+    observer.set_goal(scene.render(ep.goal[0]))
+    away = ep.start[0].copy()
+    away[:3, 3] += [5.0, 0.0, 0.0]  # the tag is out of view
+    first = observer.observe(scene.render(away))
+    assert not first.valid.any()
+    np.testing.assert_array_equal(first.current, np.zeros((1, 2, 4, 2)))
+    seen = observer.observe(scene.render(ep.start[0]))
+    assert seen.valid.all()
+    np.testing.assert_array_equal(seen.current[0, 0], np.zeros((4, 2)))  # the unseen frame
+    lost = observer.observe(scene.render(away))
+    assert not lost.valid.any()
+    np.testing.assert_array_equal(lost.current[0, -1], seen.current[0, -1])
+
+
 @pytest.mark.parametrize("shape", [(240, 320, 3), (960, 1280, 3), (480, 641), (480,)])
 def test_a_frame_of_another_size_than_the_camera_is_refused(scene, shape):
     observer = ImageObserver(Camera(), TagBoard())

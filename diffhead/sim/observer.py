@@ -23,8 +23,9 @@ class ImageObserver:
         twist = policy.act(observer.observe(frame))[0]   # (6,) camera twist, m/s and rad/s
 
     A frame in which some corner is not detected gives `valid = False` for those points (the
-    history keeps their last seen position), so the policy can refuse to act (a corner policy
-    returns a zero twist) instead of acting on stale data.
+    history keeps their last seen position, or 0 for a point not seen since `set_goal`), so the
+    policy can refuse to act (a corner policy returns a zero twist) instead of acting on stale
+    data.
     """
 
     def __init__(
@@ -52,7 +53,9 @@ class ImageObserver:
                 "crop the frame, or give ImageObserver that camera"
             )
         corners, valid = self.detector.detect_points(image)
-        return self.camera.normalize(np.where(valid[:, None], corners, 0.0)), valid
+        # undetected points are 0 (the ServoObs convention), not the normalized pixel (0, 0)
+        x = self.camera.normalize(np.where(valid[:, None], corners, 0.0))
+        return np.where(valid[:, None], x, 0.0), valid
 
     def set_goal(self, image: np.ndarray, *more: np.ndarray) -> None:
         """Detect the desired corners in the goal image, averaged over `more` frames of the
