@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from diffhead._checks import check_tensor
+from diffhead._checks import check_keys, check_tensor
 from diffhead.codec import VelocityCodec
 from diffhead.heads import ActionHead, DiffusionHead, HeadConfig, RegressionHead, build_head
 from diffhead.registry import register_decoder
@@ -92,8 +92,12 @@ class HeadDecoder(nn.Module):
 
     @classmethod
     def from_config(cls, cfg: dict) -> HeadDecoder:
-        head = build_head(HeadConfig.from_dict(cfg["head"]))
-        return cls(head, VelocityCodec.from_dict(cfg["codec"]), output=cfg.get("output", "chunk"))
+        """The decoder of a `config()` dict: strict (unknown or missing keys are refused, as
+        in the head section), the head's sizes checked before its weights are allocated."""
+        check_keys(cfg, f"{cls.kind} decoder config", ("type", "head", "codec"), ("output",))
+        config = HeadConfig.from_dict(cfg["head"])
+        codec = VelocityCodec.from_dict(cfg["codec"])
+        return cls(build_head(config), codec, output=cfg.get("output", "chunk"))
 
 
 @register_decoder("diffusion", trainer="online")

@@ -15,18 +15,22 @@ import numpy as np
 import torch
 from torch import nn
 
+from diffhead._checks import MAX_HORIZON, check_keys, check_size
 from diffhead.obs import ServoObs
 from diffhead.registry import DECODERS, ENCODERS, Decoder, Encoder
 from diffhead.serialization import (
     checkpoint_paths,
-    load_checkpoint,
     load_state_dict_strict,
+    naming_file,
+    read_checkpoint,
     save_checkpoint,
 )
 
 from .compiled import BACKENDS, CompiledPlan, compile_plan
 
 CHECKPOINT_FORMAT = "diffhead.policy/1"
+_REQUIRED = ("format", "encoder", "decoder", "n_act")  # the keys of a policy config
+_OPTIONAL = ("board", "seed", "meta")
 
 
 def obs_to_tensors(obs: ServoObs, dtype: torch.dtype = torch.float32) -> dict[str, torch.Tensor]:
@@ -337,14 +341,24 @@ class ServoPolicy(nn.Module):
 
     @classmethod
     def from_config(cls, cfg: dict) -> ServoPolicy:
-        if cfg.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"not a policy config ({CHECKPOINT_FORMAT}): {cfg.get('format')!r}")
+        """The policy of a `config()` dict, as strict in every section: unknown or missing
+        keys are refused at the top level as in the encoder, decoder and head sections, and
+        every size is checked before any weight is allocated (ValueError naming the field)."""
+        if not isinstance(cfg, dict) or cfg.get("format") != CHECKPOINT_FORMAT:
+            got = cfg.get("format") if isinstance(cfg, dict) else type(cfg).__name__
+            raise ValueError(f"not a policy config ({CHECKPOINT_FORMAT}): {got!r}")
+        check_keys(cfg, "policy config", _REQUIRED, _OPTIONAL)
+        check_size("n_act", cfg["n_act"], 1, MAX_HORIZON)
+        seed = check_size("seed", cfg.get("seed", 0), -(2**63), 2**64 - 1)  # torch's range
+        for key in ("board", "meta"):
+            if not isinstance(cfg.get(key), (dict, type(None))):
+                raise ValueError(f"{key} must be a JSON object or null, got {cfg[key]!r}")
         return cls(
             ENCODERS.build(cfg["encoder"]),
             DECODERS.build(cfg["decoder"]),
             n_act=cfg["n_act"],
             board=cfg.get("board"),
-            seed=cfg.get("seed", 0),
+            seed=seed,
             meta=cfg.get("meta"),
         )
 
@@ -357,6 +371,9 @@ class ServoPolicy(nn.Module):
         folder cannot shadow it; to load that file, give a path ("./regression",
         `Path("regression")` or "regression.json"). Anything else is a path.
         Weights must match the rebuilt network exactly (no missing, extra or reshaped keys).
+        A bad file (unreadable, a config with unknown or missing keys, a wrong type, a size
+        past the bounds of `diffhead._checks`, mismatched weights) is a ValueError whose
+        message starts with the file's path; nothing is allocated before the sizes are checked.
         """
         shipped_name = _shipped_name(name_or_path)
         if shipped_name is not None:
@@ -370,9 +387,11 @@ class ServoPolicy(nn.Module):
                     f"no checkpoint at {weights} and no shipped checkpoint named "
                     f"{str(name_or_path)!r}; shipped: {', '.join(shipped) or 'none'}"
                 )
-        tensors, cfg = load_checkpoint(name_or_path)
-        policy = cls.from_config(cfg)
-        load_state_dict_strict(policy, tensors)
+        tensors, cfg, source = read_checkpoint(name_or_path)
+        with naming_file(source):  # every error of a bad file names the file
+            policy = cls.from_config(cfg)
+        with naming_file(checkpoint_paths(name_or_path)[0]):
+            load_state_dict_strict(policy, tensors)
         policy.name = Path(str(name_or_path)).name  # for repr and reports; not saved
         return policy.eval()
 

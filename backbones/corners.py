@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from diffhead._checks import check_tensor
+from diffhead._checks import MAX_OBS, MAX_POINTS, check_keys, check_size, check_tensor
 from diffhead.registry import register_encoder
 
 if TYPE_CHECKING:
@@ -78,7 +78,17 @@ class CornerEncoder(nn.Module):
 
     @classmethod
     def from_config(cls, cfg: dict) -> CornerEncoder:
-        """The encoder of a `config()` dict (ServoPolicy checkpoints, type "corners")."""
+        """The encoder of a `config()` dict (ServoPolicy checkpoints, type "corners"): strict
+        keys and types (no 2.5 points, no "yes" for a flag), sizes bounded."""
+        optional = ("n_points", "n_obs", "with_error", "with_pose")
+        check_keys(cfg, "corners encoder config", ("type",), optional)
+        if "n_points" in cfg:
+            check_size("n_points", cfg["n_points"], 1, MAX_POINTS)
+        if "n_obs" in cfg:
+            check_size("n_obs", cfg["n_obs"], 1, MAX_OBS)
+        for flag in ("with_error", "with_pose"):
+            if flag in cfg and not isinstance(cfg[flag], bool):
+                raise ValueError(f"{flag} must be a bool, got {cfg[flag]!r}")
         return cls(**{k: v for k, v in cfg.items() if k != "type"})
 
     @classmethod

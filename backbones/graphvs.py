@@ -21,6 +21,7 @@ the GraphVS `ServoPolicy` are glue with the adapters: `diffhead.adapters.graph`.
 from __future__ import annotations
 
 import importlib
+import math
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -29,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from diffhead._checks import MAX_POINTS, MAX_WIDTH, check_keys, check_size
 from diffhead.registry import register_decoder, register_encoder
 
 from .graph_layers import AttentionPool, ClusterEncoder, GraphConvGRUCell, PERConv, mlp
@@ -136,8 +138,8 @@ class GraphVSEncoder(nn.Module):
 
     def __init__(self, hidden: int = 128, max_clusters: int = 16) -> None:
         super().__init__()
-        if hidden < 1 or max_clusters < 1:
-            raise ValueError(f"hidden and max_clusters must be >= 1, got {hidden}, {max_clusters}")
+        check_size("hidden", hidden, 1, MAX_WIDTH)
+        check_size("max_clusters", max_clusters, 1, MAX_POINTS)
         self.hidden = hidden
         self.max_clusters = max_clusters
         self.clusters = ClusterEncoder(hidden)
@@ -157,7 +159,8 @@ class GraphVSEncoder(nn.Module):
     @classmethod
     def from_config(cls, cfg: dict) -> GraphVSEncoder:
         _check_type(cfg, "GraphVSEncoder")
-        return cls(hidden=int(cfg["hidden"]), max_clusters=int(cfg["max_clusters"]))
+        check_keys(cfg, "graphvs encoder config", ("type", "hidden", "max_clusters"))
+        return cls(hidden=cfg["hidden"], max_clusters=cfg["max_clusters"])
 
     def can_act(self, valid: Tensor) -> Tensor:
         """(B,) bool: GraphVS acts on any subset of the points, so it needs at least one seen."""
@@ -291,6 +294,13 @@ class GraphVSDecoder(nn.Module):
 
     def __init__(self, hidden: int = 128, norm_weight: float = 0.1) -> None:
         super().__init__()
+        check_size("hidden", hidden, 1, MAX_WIDTH)
+        if (
+            isinstance(norm_weight, bool)
+            or not isinstance(norm_weight, (int, float))
+            or not 0 <= norm_weight < math.inf
+        ):
+            raise ValueError(f"norm_weight must be a finite number >= 0, got {norm_weight!r}")
         self.direction = mlp(hidden, hidden, 6)
         self.norm_logit = mlp(hidden, hidden, 1)
         self.norm_weight = norm_weight
@@ -306,7 +316,8 @@ class GraphVSDecoder(nn.Module):
     @classmethod
     def from_config(cls, cfg: dict) -> GraphVSDecoder:
         _check_type(cfg, "GraphVSDecoder")
-        return cls(hidden=int(cfg["hidden"]), norm_weight=float(cfg["norm_weight"]))
+        check_keys(cfg, "graphvs decoder config", ("type", "hidden", "norm_weight"))
+        return cls(hidden=cfg["hidden"], norm_weight=cfg["norm_weight"])
 
     @classmethod
     def for_features(cls, in_features: int) -> GraphVSDecoder:

@@ -25,3 +25,41 @@ def check_tensor(name: str, x: object, shape: Sequence[int | str]) -> torch.Tens
     if not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} must be finite, got NaN or inf entries")
     return x
+
+
+# Size bounds of the network configs, checked before any tensor is allocated, so that a config
+# read from a file (`"width": 1000000000`) is a ValueError naming the field instead of torch
+# trying to allocate hundreds of GB. Each is orders of magnitude past any servo network.
+MAX_WIDTH = 65_536  # features per layer (width, cond_dim, hidden): shipped nets use <= 256
+MAX_DEPTH = 64  # residual blocks: the shipped heads have 3; past ~8 a plain MLP gains nothing
+MAX_HORIZON = 1_024  # actions per chunk: ~100 s of control at 10 Hz; the shipped use <= 8
+MAX_STEPS = 10_000  # num_train_steps / sampling steps: DDPM uses 100, samplers 1 to 100
+MAX_POINTS = 65_536  # target points per frame: a tag has 4, a dense CNS scene a few hundred
+MAX_OBS = 1_024  # frames of history an encoder reads: the shipped read 1
+MAX_PARAMETERS = 2**28  # weights of one network (1 GiB in float32): the shipped have < 1M
+
+
+def check_size(name: str, value: object, minimum: int, maximum: int) -> int:
+    """An int (not a bool, not a float such as JSON's 1e9) in [minimum, maximum], or a
+    ValueError naming `name`, the range and the value."""
+    if isinstance(value, bool) or not isinstance(value, int) or not minimum <= value <= maximum:
+        raise ValueError(f"{name} must be an int in [{minimum}, {maximum}], got {value!r}")
+    return value
+
+
+def check_keys(
+    cfg: object, who: str, required: Sequence[str], optional: Sequence[str] = ()
+) -> dict:
+    """`cfg` as a dict holding every key of `required` and nothing outside required +
+    optional, or a ValueError naming `who`, the missing or unknown keys and the valid ones."""
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{who} must be a JSON object, got {type(cfg).__name__}")
+    valid = set(required) | set(optional)
+    missing = [k for k in required if k not in cfg]
+    unknown = sorted(str(k) for k in cfg if k not in valid)
+    if missing or unknown:
+        parts = [f"missing keys {missing}"] * bool(missing) + [f"unknown keys {unknown}"] * bool(
+            unknown
+        )
+        raise ValueError(f"{who}: {'; '.join(parts)}; valid: {', '.join(sorted(valid))}")
+    return cfg

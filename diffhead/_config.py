@@ -25,12 +25,25 @@ class DictConfig:
 
     @classmethod
     def from_dict(cls: type[C], d: dict) -> C:
-        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        if not isinstance(d, dict):
+            raise ValueError(f"a {cls.__name__} must be a JSON object, got {type(d).__name__}")
+        fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+        names = {f.name for f in fields}
         unknown = set(d) - names
         if unknown:
             raise ValueError(
-                f"unknown {cls.__name__} keys {sorted(unknown)}; valid: {', '.join(sorted(names))}"
+                f"unknown {cls.__name__} keys {sorted(map(str, unknown))}; "
+                f"valid: {', '.join(sorted(names))}"
             )
+        missing = [
+            f.name
+            for f in fields
+            if f.name not in d
+            and f.default is dataclasses.MISSING
+            and f.default_factory is dataclasses.MISSING
+        ]
+        if missing:
+            raise ValueError(f"{cls.__name__} is missing keys {missing}")
         return cls(**d)
 
     def replace(self: C, **changes) -> C:

@@ -34,14 +34,48 @@ def _saved(out: str, policy) -> None:
     )
 
 
+# `train` flags that only one trainer reads: given to the other, they are refused, not ignored
+_ONLINE_ONLY = (
+    "preset",
+    "head",
+    "objective",
+    "with_pose",
+    "static",
+    "no_error_features",
+    "prediction",
+    "epochs",
+    "observation",
+    "n_obs",
+    "warmup_frames",
+)
+_SEQUENCE_ONLY = ("init_weights", "init", "num_envs", "teacher")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _refuse(args: argparse.Namespace, names: tuple[str, ...], where: str) -> None:
+    """ValueError naming every flag of `names` given on the command line (not None / False):
+    `where` (a verb, a backbone) does not read them, and a flag must never be silently ignored."""
+    given = [_flag(n) for n in names if getattr(args, n, None) not in (None, False)]
+    if given:
+        verb = "does" if len(given) == 1 else "do"
+        raise ValueError(f"{' '.join(given)} {verb} not apply to {where}")
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from diffhead.adapters import ENCODERS
 
     if args.backbone in ENCODERS.backbones("sequence"):
+        _refuse(args, _ONLINE_ONLY, f"--backbone {args.backbone} (the sequence trainer)")
         return _cmd_train_sequence(args)
     from diffhead.train import TrainConfig, train
     from diffhead.train.presets import preset
 
+    sequence = " / ".join(ENCODERS.backbones("sequence"))
+    where = f"--backbone {args.backbone or 'corners'} (the online trainer; {sequence} only)"
+    _refuse(args, _SEQUENCE_ONLY, where)
     cfg = preset(args.preset) if args.preset else TrainConfig()
     changes = {
         k: v
@@ -55,6 +89,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "sampling": args.set,
             "observation": args.observation,
             "n_obs": args.n_obs,
+            "warmup_frames": args.warmup_frames,
         }.items()
         if v is not None
     }
@@ -68,6 +103,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
         changes["static"] = True
     if args.checkpoint_every is not None:
         changes["checkpoint_every"] = args.checkpoint_every
+    final = {k: changes.get(k, getattr(cfg, k)) for k in ("static", "head", "frames")}
+    if args.epochs is not None and not final["static"]:
+        raise ValueError("--epochs applies to --static runs only (online runs count --frames)")
+    if args.warmup_frames is not None and final["static"]:
+        raise ValueError("--warmup-frames does not apply to --static runs (they have no warm-up)")
+    if args.objective is not None and final["head"] == "regression":
+        raise ValueError("--objective does not apply to a regression head")
+    warmup, frames = changes.get("warmup_frames", cfg.warmup_frames), final["frames"]
+    if not final["static"] and isinstance(frames, int) and frames >= 1 and warmup >= frames:
+        raise ValueError(
+            f"warmup_frames must be in [0, frames), got {warmup} with --frames {frames}; "
+            f"give a shorter warm-up with --warmup-frames N (0 <= N < {frames})"
+        )
     cfg = cfg.replace(**changes)
     _threads(args.threads)
     _saved(args.out, train(cfg, args.out, progress=not args.quiet))
@@ -89,8 +137,10 @@ def _cmd_train_sequence(args: argparse.Namespace) -> int:
         }.items()
         if v is not None
     }
+    if args.init is not None and not args.init_weights:
+        raise ValueError("--init needs --init-weights (the CNS release weights to start from)")
     if args.init_weights:
-        changes["init"] = args.init
+        changes["init"] = args.init or "cns-encoder"
     if args.checkpoint_every is not None:
         changes["checkpoint_every"] = args.checkpoint_every
     cfg = SequenceConfig(backbone=args.backbone, **changes)
@@ -168,6 +218,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from diffhead.sim.calibrate import fit_detector_model, measure_detector
     from diffhead.sim.observation import DetectorParams
 
+    _threads(args.threads)
     command = "diffhead calibrate-detector " + " ".join(
         f"--{k.replace('_', '-')} {v}"
         for k, v in (
@@ -260,7 +311,6 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--init",
         choices=["cns-encoder", "cns"],
-        default="cns-encoder",
         help="with --init-weights: cns-encoder (default) gives both arms a random "
         "decoder; cns also keeps CNS's GraphVS decoder",
     )
@@ -287,6 +337,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--epochs", type=int, help="static: passes over the dataset")
     t.add_argument("--frames", type=int, help="frame budget (labelled frames collected)")
+    t.add_argument(
+        "--warmup-frames",
+        type=int,
+        help="online: frames collected before the first gradient step (default: the "
+        "config's, 10,000; must be below --frames)",
+    )
     t.add_argument(
         "--set",
         choices=["A", "B", "C", "AB", "ABC"],

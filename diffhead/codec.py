@@ -37,10 +37,14 @@ _DTYPES = (torch.float32, torch.float64)  # see the module docstring for float16
 
 def _norm_and_scale(parts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(|parts / s|, s) per 3-vector of `parts` (..., 2, 3), both (..., 2): s = 1 except where
-    |parts| overflows to inf, where s is the part's largest |entry|, so that direction = parts /
-    s / |parts / s| stays a unit vector (bit-identical to the plain norm everywhere else)."""
+    |parts| overflows to inf or its squares underflow (largest |entry| below sqrt of the
+    dtype's smallest normal), where s is the part's largest |entry|, so that direction =
+    parts / s / |parts / s| stays a unit vector (bit-identical to the plain norm elsewhere)."""
     norm = torch.linalg.vector_norm(parts, dim=-1)
-    scale = torch.where(torch.isinf(norm), parts.abs().amax(dim=-1), 1.0)
+    largest = parts.abs().amax(dim=-1)
+    tiny = torch.finfo(parts.dtype).tiny ** 0.5
+    rescale = torch.isinf(norm) | ((largest > 0) & (largest < tiny))
+    scale = torch.where(rescale, largest, 1.0)
     return torch.linalg.vector_norm(parts / scale.unsqueeze(-1), dim=-1), scale
 
 
@@ -109,6 +113,10 @@ class VelocityCodec:
 
     @classmethod
     def from_dict(cls, d: dict) -> VelocityCodec:
+        if not isinstance(d, dict):
+            raise ValueError(
+                f"a VelocityCodec config must be a JSON object, got {type(d).__name__}"
+            )
         unknown = set(d) - {"m_min", "m_max"}
         if unknown:
             raise ValueError(f"unknown VelocityCodec keys {sorted(unknown)}; valid: m_max, m_min")

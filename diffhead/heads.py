@@ -26,12 +26,26 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from diffhead._checks import check_tensor
+from diffhead._checks import (
+    MAX_DEPTH,
+    MAX_HORIZON,
+    MAX_PARAMETERS,
+    MAX_STEPS,
+    MAX_WIDTH,
+    check_keys,
+    check_tensor,
+)
 from diffhead._config import DictConfig
 from diffhead.denoiser import Denoiser, RegressionTrunk
 from diffhead.samplers import SAMPLERS, SHORTCUT_LEVELS, samplers_of
 from diffhead.schedules import CosineSchedule, flow_interpolate
-from diffhead.serialization import load_checkpoint, load_state_dict_strict, save_checkpoint
+from diffhead.serialization import (
+    checkpoint_paths,
+    load_state_dict_strict,
+    naming_file,
+    read_checkpoint,
+    save_checkpoint,
+)
 
 OBJECTIVES = ("flow", "ddpm", "shortcut", "regression")
 FLOW_OBJECTIVES = ("flow", "shortcut")  # the objectives that take a `prediction`
@@ -93,9 +107,25 @@ class HeadConfig(DictConfig):
     temperature: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("cond_dim", "action_dim", "horizon", "width", "num_train_steps", "time_dim"):
-            _check_int(name, getattr(self, name), minimum=1)
-        _check_int("depth", self.depth, minimum=0)
+        for name, maximum in (
+            ("cond_dim", MAX_WIDTH),
+            ("action_dim", MAX_WIDTH),
+            ("horizon", MAX_HORIZON),
+            ("width", MAX_WIDTH),
+            ("num_train_steps", MAX_STEPS),
+            ("time_dim", MAX_WIDTH),
+        ):
+            _check_int(name, getattr(self, name), minimum=1, maximum=maximum)
+        _check_int("depth", self.depth, minimum=0, maximum=MAX_DEPTH)
+        if self.steps is not None:
+            _check_int("steps", self.steps, minimum=1, maximum=MAX_STEPS)
+        n = self.parameter_estimate()
+        if n > MAX_PARAMETERS:
+            raise ValueError(
+                f"a head of width={self.width}, depth={self.depth}, cond_dim={self.cond_dim}, "
+                f"horizon={self.horizon}, action_dim={self.action_dim} has about {n:,} "
+                f"parameters, over MAX_PARAMETERS={MAX_PARAMETERS:,}"
+            )
         if self.time_dim % 2:
             raise ValueError(f"time_dim must be even, got {self.time_dim}")
         if self.objective not in OBJECTIVES:
@@ -133,6 +163,13 @@ class HeadConfig(DictConfig):
         entry.check(steps, self.num_train_steps)
         object.__setattr__(self, "steps", steps)
 
+    def parameter_estimate(self) -> int:
+        """About the number of weights the head has (inputs, 2 x depth residual layers, the
+        output), computed from the config alone: the bound is checked before allocating."""
+        out = self.horizon * self.action_dim
+        inputs = self.cond_dim + out + self.time_dim  # condition, noisy action, time embedding
+        return self.width * (inputs + out + self.width * (2 * self.depth + 1))
+
 
 def _check_sampler(sampler: object, objective: str) -> str:
     valid = samplers_of(objective)
@@ -143,9 +180,13 @@ def _check_sampler(sampler: object, objective: str) -> str:
     return sampler  # type: ignore[return-value]
 
 
-def _check_int(name: str, value: object, minimum: int) -> None:
+def _check_int(name: str, value: object, minimum: int, maximum: int) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    if value > maximum:
+        raise ValueError(
+            f"{name} must be <= {maximum:,} (a size bound, see _checks), got {value!r}"
+        )
 
 
 def _check_temperature(value: object) -> float:
@@ -216,17 +257,21 @@ class ActionHead(nn.Module, ABC):
     @classmethod
     def load(cls: type[H], path: str | os.PathLike) -> H:
         """Rebuild a head saved by `save` (on CPU, in the dtype it was saved in)."""
-        tensors, meta = load_checkpoint(path)
-        if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
-            got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        tensors, meta, source = read_checkpoint(path)
+        if meta.get("format") != CHECKPOINT_FORMAT:
+            got = meta.get("format")
             raise ValueError(f"{path} is not a head checkpoint ({CHECKPOINT_FORMAT}), got {got!r}")
-        head = build_head(HeadConfig.from_dict(meta["config"]))
+        with naming_file(source):
+            check_keys(meta, "head checkpoint", ("format", "config"))
+            config = HeadConfig.from_dict(meta["config"])
+        head = build_head(config)
         if not isinstance(head, cls):
             raise TypeError(f"{path} holds a {type(head).__name__}, not a {cls.__name__}")
         dtypes = {t.dtype for t in tensors.values() if t.is_floating_point()}
         if len(dtypes) == 1:
             head.to(dtypes.pop())
-        load_state_dict_strict(head, tensors)
+        with naming_file(checkpoint_paths(path)[0]):
+            load_state_dict_strict(head, tensors)
         return head
 
 

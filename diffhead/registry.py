@@ -166,6 +166,10 @@ class Registry:
 
     def build(self, cfg: dict) -> torch.nn.Module:
         """The module a `config()` dict describes, by its "type"."""
+        if not isinstance(cfg, dict):
+            raise ValueError(
+                f"a {self.kind} config must be a JSON object, got {type(cfg).__name__}"
+            )
         return self[cfg.get("type")].from_config(cfg)
 
 

@@ -19,6 +19,8 @@ import json
 import os
 import tempfile
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -128,6 +130,28 @@ def load_checkpoint(
     config, the JSON) is missing, and ValueError naming the file when a file is truncated or
     is not safetensors / JSON, or when a floating tensor holds NaN or inf.
     """
+    tensors, config, _ = read_checkpoint(path, device)
+    return tensors, config
+
+
+@contextmanager
+def naming_file(source: str | os.PathLike) -> Iterator[None]:
+    """Re-raise what a config builder or a strict state-dict load raises on a bad file
+    (ValueError, TypeError, KeyError) as one ValueError whose message starts with `source`."""
+    try:
+        yield
+    except KeyError as err:
+        key = err.args[0] if err.args else None
+        raise ValueError(f"{source}: the config has no key {key!r}") from err
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{source}: {err}") from err
+
+
+def read_checkpoint(
+    path: str | os.PathLike, device: str | torch.device = "cpu"
+) -> tuple[dict[str, torch.Tensor], dict, Path]:
+    """`load_checkpoint`, plus the file the config came from (the weights file when it embeds
+    the config, else the JSON), for errors that name the file."""
     from safetensors import safe_open
 
     weights, cfg = checkpoint_paths(path)
@@ -146,7 +170,7 @@ def load_checkpoint(
     if embedded is None:
         if not cfg.is_file():
             raise FileNotFoundError(f"checkpoint {path} is incomplete; missing: {cfg}")
-        return tensors, _read_json(cfg, cfg.read_bytes())
+        return tensors, _read_json(cfg, cfg.read_bytes()), cfg
     config = _read_json(weights, embedded)
     if cfg.is_file():
         try:
@@ -157,9 +181,9 @@ def load_checkpoint(
             warnings.warn(
                 f"{cfg} differs from the config stored inside {weights} (an "
                 "interrupted save or a hand edit); using the one inside the weights",
-                stacklevel=2,
+                stacklevel=3,
             )
-    return tensors, config
+    return tensors, config, weights
 
 
 def load_state_dict_strict(module: nn.Module, tensors: dict[str, torch.Tensor]) -> None:

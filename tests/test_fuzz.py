@@ -219,10 +219,10 @@ def _check_mutated(folder: Path, saved: dict, which: str, data: bytes) -> None:
             return
         try:
             policy = ServoPolicy.load(folder / "p")
-        except (ValueError, TypeError, KeyError) as err:
-            # a bit flip inside the embedded config: refused by the builders (whose messages
-            # do not all name the file yet; adapters/ owns them)
+        except ValueError as err:
+            # a bit flip inside the embedded config: refused by the builders, naming the file
             assert which == ".safetensors", f"{path}: {err!r}"
+            assert str(folder / "p.safetensors") in str(err), err
             return
     assert all(torch.isfinite(v).all() for v in tensors.values() if v.is_floating_point())
     assert dataclasses.is_dataclass(policy.decoder.head.config)

@@ -193,3 +193,10 @@ def test_rendered_env_releases_its_renderer():
         env.reset()
         scene = env.observation._scene
     assert scene._client is None
+
+
+def test_a_model_built_for_another_world_is_refused():
+    model = make_observation("detector", TagBoard(), Camera(), 4)
+    assert ServoEnv(4, observation=model).observation is model
+    with pytest.raises(ValueError, match="built for 4 envs"):
+        ServoEnv(3, observation=model)

@@ -288,6 +288,124 @@ def test_cli_threads_after_the_verb_and_checkpoint_every_reach_the_run(monkeypat
     assert json.dumps(seen["cfg"].to_dict())
 
 
+@pytest.fixture
+def fake_trainers(monkeypatch):
+    """Both trainers replaced by a recorder: the configs the CLI builds, no training."""
+    import diffhead.train
+    import diffhead.train.sequence
+
+    seen = []
+
+    def fake(cfg, out, *, progress):
+        seen.append(cfg)
+        return ServoPolicy.load("regression")
+
+    monkeypatch.setattr(diffhead.train, "train", fake)
+    monkeypatch.setattr(diffhead.train.sequence, "train_sequence", fake)
+    return seen
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["--backbone", "graphvs", "--head", "regression"],
+            "--head does not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--with-pose"],
+            "--with-pose does not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphdiffvs", "--static"],
+            "--static does not apply to --backbone graphdiffvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--observation", "exact"],
+            "--observation does not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--preset", "regression"],
+            "--preset does not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--objective", "ddpm", "--n-obs", "2"],
+            "--objective --n-obs do not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--warmup-frames", "10"],
+            "--warmup-frames does not apply to --backbone graphvs",
+        ),
+        (["--init-weights", "cns.pth"], "--init-weights does not apply to --backbone corners"),
+        (
+            ["--backbone", "corners", "--teacher", "hybrid"],
+            "--teacher does not apply to --backbone corners",
+        ),
+        (["--num-envs", "8"], "--num-envs does not apply to --backbone corners"),
+        (["--backbone", "graphvs", "--init", "cns"], "--init needs --init-weights"),
+        (["--epochs", "3"], "--epochs applies to --static runs only"),
+        (["--static", "--warmup-frames", "10"], "--warmup-frames does not apply to --static runs"),
+        (
+            ["--head", "regression", "--objective", "ddpm"],
+            "--objective does not apply to a regression head",
+        ),
+        (
+            ["--preset", "regression", "--objective", "ddpm"],
+            "--objective does not apply to a regression head",
+        ),
+    ],
+)
+def test_cli_train_refuses_flags_that_the_backbone_or_verb_would_ignore(
+    capsys, tmp_path, fake_trainers, argv, message
+):
+    with pytest.raises(SystemExit) as err:
+        main(["train", *argv, "--out", str(tmp_path), "--quiet"])
+    assert err.value.code == 2 and not fake_trainers
+    out = capsys.readouterr().err
+    assert out.startswith(f"diffhead: error: {message}") and out.count("\n") == 1, out
+
+
+def test_cli_train_frames_below_the_default_warm_up_names_the_flag_that_sets_it(
+    capsys, tmp_path, fake_trainers
+):
+    with pytest.raises(SystemExit) as err:
+        main(["train", "--frames", "5000", "--out", str(tmp_path), "--quiet"])
+    assert err.value.code == 2 and not fake_trainers
+    out = capsys.readouterr().err
+    assert out.startswith("diffhead: error: warmup_frames must be in [0, frames)")
+    assert "--warmup-frames" in out
+    main(
+        ["train", "--frames", "5000", "--warmup-frames", "1000", "--out", str(tmp_path), "--quiet"]
+    )
+    main(["train", "--backbone", "graphvs", "--init-weights", "w.pth", "--out", str(tmp_path)])
+    online, sequence = fake_trainers
+    assert (online.frames, online.warmup_frames) == (5000, 1000)
+    assert (sequence.init, sequence.init_weights) == ("cns-encoder", "w.pth")
+
+
+def test_cli_calibrate_detector_honours_threads(monkeypatch, capsys, tmp_path):
+    import diffhead.sim.calibrate
+
+    seen = {}
+
+    def fake_measure(*args, **kwargs):
+        seen["threads"] = torch.get_num_threads()
+        raise ValueError("stopped here")
+
+    monkeypatch.setattr(diffhead.sim.calibrate, "measure_detector", fake_measure)
+    before = torch.get_num_threads()
+    target = 1 if before != 1 else 2
+    try:
+        with pytest.raises(SystemExit):
+            main(
+                ["calibrate-detector", "--out", str(tmp_path / "m.json"), "--threads", str(target)]
+            )
+    finally:
+        torch.set_num_threads(before)
+    assert seen["threads"] == target
+    assert "diffhead: error: stopped here" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------- shipped names, batch sizes
 
 

@@ -13,7 +13,7 @@ from diffhead import (
     load_state_dict_strict,
     save_checkpoint,
 )
-from diffhead.heads import ActionHead
+from diffhead.heads import ActionHead, HeadConfig
 from diffhead.serialization import checkpoint_paths
 
 
@@ -178,3 +178,162 @@ def test_shipped_checkpoints_load_bit_identically_to_their_files():
         raw = load_file(str(resources.files("diffhead") / "checkpoints" / f"{name}.safetensors"))
         state = ServoPolicy.load(name).state_dict()
         assert raw.keys() == state.keys() and all(torch.equal(raw[k], state[k]) for k in raw)
+
+
+# ---------------------------------------------------------------- strict, bounded policy configs
+
+
+def _policy_state(name: str) -> tuple[dict, dict]:
+    from diffhead.adapters import ServoPolicy
+
+    policy = ServoPolicy.load(name)
+    return policy.state_dict(), policy.config()
+
+
+def _edited(cfg: dict, edit) -> dict:
+    cfg = json.loads(json.dumps(cfg))
+    edit(cfg)
+    return cfg
+
+
+def _set(section: str, key: str, value):
+    def edit(cfg):
+        (cfg if section == "top" else cfg[section])[key] = value
+
+    return edit
+
+
+def _delete(section: str, key: str):
+    def edit(cfg):
+        del (cfg if section == "top" else cfg[section])[key]
+
+    return edit
+
+
+def _head(key: str, value):
+    def edit(cfg):
+        cfg["decoder"]["head"][key] = value
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("name", "edit", "match"),
+    [
+        ("regression", _set("top", "extra", 1), r"unknown keys \['extra'\]"),
+        ("regression", _set("decoder", "extra", 1), r"unknown keys \['extra'\]"),
+        ("regression", _set("encoder", "extra", 1), r"unknown keys \['extra'\]"),
+        ("graphvs", _set("encoder", "extra", 1), r"unknown keys \['extra'\]"),
+        ("graphvs", _set("decoder", "extra", 1), r"unknown keys \['extra'\]"),
+        ("regression", _head("extra", 1), r"unknown HeadConfig keys \['extra'\]"),
+        ("regression", _delete("top", "encoder"), r"missing keys \['encoder'\]"),
+        ("regression", _delete("decoder", "codec"), r"missing keys \['codec'\]"),
+        ("graphvs", _delete("encoder", "hidden"), r"missing keys \['hidden'\]"),
+        ("regression", _delete("decoder", "head"), r"missing keys \['head'\]"),
+        ("diffusionvs", _head("cond_dim", None), "cond_dim must be an int"),
+        ("regression", _set("top", "encoder", []), "encoder config must be a JSON object"),
+        ("regression", _set("decoder", "codec", "x"), "VelocityCodec config must be a JSON"),
+        ("regression", _set("encoder", "n_points", 2.5), "n_points must be an int"),
+        ("regression", _set("encoder", "with_pose", "yes"), "with_pose must be a bool"),
+        ("graphvs", _set("decoder", "hidden", "128"), "hidden must be an int"),
+        ("regression", _set("top", "n_act", "4"), "n_act must be an int"),
+        ("regression", _set("top", "seed", 1.5), "seed must be an int"),
+    ],
+)
+def test_every_section_of_a_policy_config_is_strict_and_errors_name_the_file(
+    tmp_path, name, edit, match
+):
+    """Unknown keys are refused at the top level, in the encoder and in the decoder as in the
+    head section; a missing key or a value of the wrong type is a ValueError naming the file
+    (not a bare KeyError 'encoder', a TypeError or an AttributeError)."""
+    from diffhead.adapters import ServoPolicy
+
+    state, cfg = _policy_state(name)
+    weights, _ = save_checkpoint(tmp_path / "p", state, _edited(cfg, edit))
+    with pytest.raises(ValueError, match=match) as err:
+        ServoPolicy.load(tmp_path / "p")
+    assert str(weights) in str(err.value)
+
+
+def test_a_head_checkpoint_is_strict_at_the_top_level_and_names_the_file(tmp_path):
+    head = RegressionHead(3, 2, width=8, depth=1)
+    weights, _ = head.save(tmp_path / "h")
+    meta = {"format": "diffhead.head/1", "config": head.config.to_dict()}
+    for bad, match in (
+        ({**meta, "extra": 1}, r"unknown keys \['extra'\]"),
+        ({"format": meta["format"]}, r"missing keys \['config'\]"),
+        ({**meta, "config": {"width": 8}}, r"missing keys \['cond_dim'\]"),
+    ):
+        save_checkpoint(tmp_path / "h", head.state_dict(), bad)
+        with pytest.raises(ValueError, match=match) as err:
+            RegressionHead.load(tmp_path / "h")
+        assert str(weights) in str(err.value)
+    save_checkpoint(tmp_path / "h", {"w": torch.zeros(2)}, meta)
+    with pytest.raises(ValueError, match="state dict does not match") as err:
+        RegressionHead.load(tmp_path / "h")
+    assert str(weights) in str(err.value)
+
+
+class _Allocated(Exception):
+    """Raised by the guard below: a config was turned into tensors before its sizes were checked."""
+
+
+@pytest.fixture
+def allocation_guard(monkeypatch):
+    """torch.empty (every nn.Linear's weights) refuses once 50M elements were asked for."""
+    real, total = torch.empty, [0]
+
+    def guarded(*size, **kw):
+        shape = size[0] if len(size) == 1 and isinstance(size[0], (tuple, list)) else size
+        n = 1
+        for s in shape:
+            n *= int(s)
+        total[0] += n
+        if total[0] > 50_000_000:
+            raise _Allocated(f"{total[0]:,} elements allocated before validation")
+        return real(*size, **kw)
+
+    monkeypatch.setattr(torch, "empty", guarded)
+
+
+@pytest.mark.parametrize(
+    ("name", "edit", "match"),
+    [
+        ("regression", _head("width", 1_000_000_000), "width must be <= 65,536"),
+        ("diffusionvs", _head("width", 1e9), "width must be an int"),
+        ("diffusionvs", _head("horizon", 1_000_000_000), "horizon must be <= 1,024"),
+        ("diffusionvs", _head("depth", 1_000_000), "depth must be <= 64"),
+        ("regression", _head("cond_dim", 1_000_000_000), "cond_dim must be <= 65,536"),
+        ("diffusionvs", _head("time_dim", 1_000_000_000), "time_dim must be <= 65,536"),
+        ("diffusionvs", _head("steps", 1_000_000_000), "steps must be <= 10,000"),
+        ("regression", _head("width", 65_536), "has about .* parameters, over MAX_PARAMETERS"),
+        ("graphvs", _set("encoder", "hidden", 1_000_000_000), r"hidden must be an int in \["),
+        ("graphvs", _set("decoder", "hidden", 1_000_000_000), r"hidden must be an int in \["),
+        ("graphvs", _set("encoder", "max_clusters", 10**9), r"max_clusters must be an int in"),
+        ("regression", _set("top", "n_act", 10**9), r"n_act must be an int in \[1, 1024\]"),
+    ],
+)
+def test_absurd_sizes_are_refused_naming_the_field_before_anything_is_allocated(
+    tmp_path, allocation_guard, name, edit, match
+):
+    from diffhead.adapters import ServoPolicy
+
+    state, cfg = _policy_state(name)
+    weights, _ = save_checkpoint(tmp_path / "p", state, _edited(cfg, edit))
+    with pytest.raises(ValueError, match=match) as err:
+        ServoPolicy.load(tmp_path / "p")
+    assert str(weights) in str(err.value)
+
+
+def test_the_size_bounds_are_far_above_every_shipped_network():
+    from diffhead._checks import MAX_DEPTH, MAX_HORIZON, MAX_PARAMETERS, MAX_WIDTH
+    from diffhead.adapters import shipped_checkpoints
+
+    for name in shipped_checkpoints():
+        state, cfg = _policy_state(name)
+        assert sum(v.numel() for v in state.values()) * 100 < MAX_PARAMETERS
+        head = cfg["decoder"].get("head")
+        if head is not None:
+            assert head["width"] * 100 < MAX_WIDTH and head["depth"] * 10 < MAX_DEPTH
+            assert head["horizon"] * 100 < MAX_HORIZON
+            assert HeadConfig.from_dict(head).parameter_estimate() * 100 < MAX_PARAMETERS

@@ -375,3 +375,14 @@ def test_static_run_collects_once_then_trains_epochs_and_resumes_without_recolle
     obs = ServoEnv(3, "A", seed=4).reset()
     policy.reset()
     np.testing.assert_array_equal(loaded.act(obs), policy.act(obs))
+
+
+def test_init_fine_tunes_from_a_checkpoint_of_the_same_architecture():
+    cfg = preset("regression")
+    start = ServoPolicy.load(cfg.init)
+    policy = build_policy(cfg)
+    for name, tensor in start.state_dict().items():
+        assert torch.equal(policy.state_dict()[name], tensor)
+    assert policy.n_act == 1 and policy.meta["observation"]["name"] == "detector"
+    with pytest.raises(ValueError, match="does not match the architecture"):
+        build_policy(cfg.replace(width=64))

@@ -451,6 +451,11 @@ def make_observation(
     """The observation model `spec` names ("exact", "gaussian:0.5", "rendered",
     "rendered:subpix:2", "detector", "detector:my_model.json"); see the module doc."""
     if isinstance(spec, ObservationModel):
+        if spec.num_envs != num_envs or spec.board != board or spec.camera != camera:
+            raise ValueError(
+                f"observation model {spec.spec!r} was built for {spec.num_envs} envs and "
+                "another board or camera; build it for this world or pass its name"
+            )
         return spec
     if not isinstance(spec, str):
         raise ValueError(f"observation must be a model name string, got {spec!r}")
