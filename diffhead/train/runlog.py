@@ -120,12 +120,14 @@ class RunFolder:
                 shutil.rmtree(d)
 
     # ---- log ----------------------------------------------------------------------------------
-    def write_log(self, config: dict, rows: list[dict]) -> None:
-        """Rewrite log.json and log.csv from all rows so far (each file replaced atomically)."""
-        atomic_write(
-            self.out / "log.json",
-            (json.dumps({"config": config, "rows": rows}, indent=2) + "\n").encode(),
-        )
+    def write_log(self, config: dict, rows: list[dict], observation: dict | None = None) -> None:
+        """Rewrite log.json and log.csv from all rows so far (each file replaced atomically).
+        `observation`: what the run's observation model is, parameters included, so a row can
+        be traced to the observations that produced it."""
+        record = {"config": config, "rows": rows}
+        if observation is not None:
+            record["observation"] = observation
+        atomic_write(self.out / "log.json", (json.dumps(record, indent=2) + "\n").encode())
         text = io.StringIO()
         writer = csv.DictWriter(text, fieldnames=sorted({k for r in rows for k in r}))
         writer.writeheader()

@@ -266,7 +266,7 @@ class Run:
         bar.set_postfix(
             {k: round(v, 4) for k, v in row.items() if k in ("loss", "val_sr") and v is not None}
         )
-        self.folder.write_log(self.cfg.to_dict(), self.rows)
+        self.folder.write_log(self.cfg.to_dict(), self.rows, self.policy.meta.get("observation"))
 
     def _seed_segment(self) -> None:
         """Seed torch's global generator for the segment that starts here (see the module
