@@ -11,6 +11,7 @@ from diffhead.obs import ServoObs
 from diffhead.sim.board import BOARD_PRESETS, TagBoard, as_board
 from diffhead.sim.camera import Camera
 from diffhead.sim.env import ServoEnv
+from diffhead.sim.observation import OBSERVATION_MODELS, ObservationModel, make_observation
 from diffhead.sim.sampling import SAMPLE_MARGIN_PX, SAMPLING_SETS, SamplingSet, get_sampling_set
 
 _LAZY = {
@@ -34,6 +35,8 @@ __all__ = [
     "SAMPLING_SETS",
     "Camera",
     "ImageObserver",
+    "OBSERVATION_MODELS",
+    "ObservationModel",
     "PyBulletScene",
     "SamplingSet",
     "ServoEnv",
@@ -42,4 +45,5 @@ __all__ = [
     "TagDetector",
     "as_board",
     "get_sampling_set",
+    "make_observation",
 ]
