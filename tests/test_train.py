@@ -389,21 +389,7 @@ def test_init_fine_tunes_from_a_checkpoint_of_the_same_architecture():
 
 
 def test_the_run_log_records_the_observation_model_with_its_parameters(tmp_path):
-    cfg = TrainConfig(
-        frames=256,
-        num_envs=8,
-        frames_per_update=8,
-        warmup_frames=64,
-        width=16,
-        depth=1,
-        horizon=2,
-        batch_size=16,
-        eval_every=10**9,
-        eval_trials=1,
-        log_every=128,
-        checkpoint_every=256,
-        observation="detector",
-    )
+    cfg = TINY_RESUME.replace(frames=256, observation="detector", log_every=128)
     Run(cfg, tmp_path / "run", progress=False).train()
     log = json.loads((tmp_path / "run" / "log.json").read_text())
     assert log["config"]["observation"] == "detector"
