@@ -183,25 +183,22 @@ def _load_policy(args: argparse.Namespace):
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from diffhead.bench import evaluate
+    from diffhead.bench.report import observation_name
 
     _threads(args.threads)
     policy = _load_policy(args)
     name = args.controller or Path(str(args.checkpoint)).name
-    observation = args.observation
-    if args.render or args.pixel_noise:
-        if observation != "exact":
-            raise ValueError(
-                "--render / --pixel-noise are deprecated spellings of --observation; give one"
-            )
-        observation = "rendered" if args.render else f"gaussian:{args.pixel_noise:g}"
     report = evaluate(
         policy,
         args.set,
         trials=args.trials,
         seed=args.seed,
-        observation=observation,
+        observation=args.observation,
         board=args.board,
+        render=args.render or None,  # deprecated spellings, mapped by the world
+        pixel_noise=args.pixel_noise or None,
     )
+    observation = observation_name(report.config)
     print(report)
     tag = observation.replace(":", "-").replace("/", "_")
     out = Path(args.out) if args.out else Path("eval_out") / f"eval-{name}-{args.set}-{tag}.json"
@@ -386,9 +383,11 @@ def build_parser() -> argparse.ArgumentParser:
         choices=sorted(BOARD_PRESETS),
         help="board (default: the checkpoint's, or one 0.2 m tag)",
     )
-    e.add_argument("--render", action="store_true", help="deprecated: --observation rendered")
     e.add_argument(
-        "--pixel-noise", type=float, default=0.0, help="deprecated: --observation gaussian:<px>"
+        "--render", action="store_true", help="deprecated: --observation rendered:subpix"
+    )
+    e.add_argument(
+        "--pixel-noise", type=float, default=0.0, help="deprecated: --observation gaussian:<px>:0"
     )
     e.add_argument("--out", help="report JSON (default eval_out/eval-<name>-<set>-<obs>.json)")
     e.add_argument("--plot", help="also write the report's PNG here")

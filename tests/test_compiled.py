@@ -27,21 +27,6 @@ def _policy(objective: str = "flow", seed: int = 0, **head) -> ServoPolicy:
     return ServoPolicy(enc, dec, n_act=2, seed=seed)
 
 
-def _rollout(policy: ServoPolicy, b: int, steps: int = 6, reset_at: int | None = None):
-    """Twists of `steps` act() calls on a seeded env, optionally resetting env 0 midway."""
-    env = ServoEnv(b, "A", seed=5)
-    obs = env.reset()
-    policy.reset()
-    out = []
-    for k in range(steps):
-        if k == reset_at:
-            policy.reset(np.arange(b) == 0)
-        twist = policy.act(obs)
-        out.append(twist)
-        obs, _ = env.step(twist)
-    return np.stack(out)
-
-
 @pytest.mark.parametrize(
     ("objective", "head"),
     [
@@ -52,15 +37,15 @@ def _rollout(policy: ServoPolicy, b: int, steps: int = 6, reset_at: int | None =
         ("flow", {"temperature": 0.5}),
     ],
 )
-def test_compiled_policy_gives_the_eager_twists_for_the_same_seed(objective, head):
-    eager = _rollout(_policy(objective, **head), 3)
-    compiled = _rollout(_policy(objective, **head).compile(3), 3)
+def test_compiled_policy_gives_the_eager_twists_for_the_same_seed(objective, head, rollout):
+    eager = rollout(_policy(objective, **head), 3)
+    compiled = rollout(_policy(objective, **head).compile(3), 3)
     np.testing.assert_allclose(compiled, eager, rtol=1e-6, atol=1e-7)
 
 
-def test_a_subset_replan_pads_to_the_compiled_batch_and_matches_eager():
-    eager = _rollout(_policy(), 3, reset_at=3)  # env 0 replans alone at step 3
-    compiled = _rollout(_policy().compile(3), 3, reset_at=3)
+def test_a_subset_replan_pads_to_the_compiled_batch_and_matches_eager(rollout):
+    eager = rollout(_policy(), 3, reset_at=3)  # env 0 replans alone at step 3
+    compiled = rollout(_policy().compile(3), 3, reset_at=3)
     np.testing.assert_allclose(compiled, eager, rtol=1e-6, atol=1e-7)
 
 

@@ -29,30 +29,18 @@ def _policy(objective: str = "flow", with_pose: bool = False, seed: int = 0) -> 
     return ServoPolicy(enc, dec, n_act=2, seed=seed)
 
 
-def _rollout(policy, b: int = 3, steps: int = 5, reset_at: int | None = None) -> np.ndarray:
-    env = ServoEnv(b, "A", seed=4)
-    obs = env.reset()
-    policy.reset()
-    out = []
-    for k in range(steps):
-        if k == reset_at:
-            policy.reset(np.arange(b) == 1)
-        twist = policy.act(obs)
-        out.append(twist)
-        obs, _ = env.step(twist)
-    return np.stack(out)
-
-
 @pytest.mark.parametrize(
     ("objective", "with_pose"),
     [("flow", False), ("ddpm", False), ("shortcut", False), ("regression", True)],
 )
-def test_onnx_policy_gives_the_torch_twists_for_the_same_noise(tmp_path, objective, with_pose):
+def test_onnx_policy_gives_the_torch_twists_for_the_same_noise(
+    tmp_path, objective, with_pose, rollout
+):
     policy = _policy(objective, with_pose)
     path = policy.export_onnx(tmp_path / "p.onnx")
     onnx_policy = OnnxPolicy(path, expect=policy)
     np.testing.assert_allclose(
-        _rollout(onnx_policy, reset_at=2), _rollout(policy, reset_at=2), atol=1e-5, rtol=0
+        rollout(onnx_policy, 3, reset_at=2), rollout(policy, 3, reset_at=2), atol=1e-5, rtol=0
     )
 
 

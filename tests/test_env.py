@@ -117,7 +117,10 @@ def test_gaussian_observation_perturbs_the_goal_by_default():
 def test_deprecated_pixel_noise_maps_to_the_gaussian_model():
     with pytest.warns(DeprecationWarning, match="observation="):
         env = ServoEnv(2, "A", pixel_noise=0.5, seed=0)
-    assert env.observation.spec == "gaussian:0.5"
+    assert env.observation.spec == "gaussian:0.5:0"  # 0.1's behaviour: the goal stays exact
+    obs = env.reset()
+    clean = env.camera.normalize(env.camera.project(env.board.corners, env.T_wd))
+    np.testing.assert_allclose(obs.desired, clean, atol=1e-12)
     with pytest.raises(ValueError, match="observation= alone"):
         ServoEnv(2, "A", pixel_noise=0.5, observation="detector")
 

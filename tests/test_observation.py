@@ -146,7 +146,7 @@ def test_train_config_records_the_observation_and_reads_old_pixel_noise():
     old = cfg.to_dict()
     del old["observation"]
     old["pixel_noise"] = 0.5
-    assert TrainConfig.from_dict(old).observation == "gaussian:0.5"
+    assert TrainConfig.from_dict(old).observation == "gaussian:0.5:0"  # current corners only
     old["pixel_noise"] = 0.0
     assert TrainConfig.from_dict(old).observation == "exact"
     with pytest.raises(ValueError, match="unknown observation model"):

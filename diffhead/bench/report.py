@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffhead.sim.observation import legacy_observation
+
 CRITERIA: dict[str, tuple[float, float]] = {
     "primary": (0.01, 1.0),
     "paper": (0.05, 3.0),
@@ -223,7 +225,4 @@ def observation_name(config: dict) -> str:
     """The observation model a report's config records (older reports: render / pixel_noise)."""
     if "observation" in config:
         return config["observation"]["name"]
-    if config.get("render"):
-        return "rendered:subpix"
-    noise = config.get("pixel_noise", 0.0)
-    return f"gaussian:{noise:g} (current corners only)" if noise else "exact"
+    return legacy_observation(config.get("pixel_noise"), config.get("render"))

@@ -31,7 +31,13 @@ from diffhead.geometry import pose_errors, se3_exp, se3_inv
 from diffhead.obs import ServoObs
 from diffhead.sim.board import TagBoard, as_board
 from diffhead.sim.camera import Camera
-from diffhead.sim.observation import ObservationModel, in_view, make_observation
+from diffhead.sim.observation import (
+    ObservationModel,
+    RenderedObservation,
+    in_view,
+    legacy_observation,
+    make_observation,
+)
 from diffhead.sim.sampling import SamplingSet, get_sampling_set
 
 
@@ -58,8 +64,8 @@ class ServoEnv:
             frames with a missed corner before a feature loss, for models that can miss
             (defaults: `control.defaults`).
         seed: seed of the env's generator (poses and noise).
-        pixel_noise, render: deprecated spellings of observation="gaussian:<px>" (which now
-            perturbs the goal corners too) and observation="rendered".
+        pixel_noise, render: deprecated spellings of `legacy_observation(pixel_noise, render)`
+            ("gaussian:<px>:0", "rendered:subpix": 0.1's behaviour).
         expert: the law behind `expert()` / `expert_chunk()` (default `Expert()`).
     """
 
@@ -144,7 +150,7 @@ class ServoEnv:
     @property
     def render(self) -> bool:
         """Whether frames are rendered and detected (the `rendered` observation model)."""
-        return self.observation.spec.startswith("rendered")
+        return isinstance(self.observation, RenderedObservation)
 
     def close(self) -> None:
         """Release the observation model's resources (a renderer's client); idempotent."""
@@ -345,17 +351,10 @@ def _legacy_observation(
         raise ValueError(
             "give observation= alone; pixel_noise= and render= are its deprecated spellings"
         )
+    name = legacy_observation(pixel_noise, render)
     warnings.warn(
-        "ServoEnv(pixel_noise=, render=) are deprecated: use observation="
-        "'gaussian:<px>' or 'rendered' (gaussian noise now perturbs the goal corners "
-        "too)",
+        f"ServoEnv(pixel_noise=, render=) are deprecated: use observation={name!r}",
         DeprecationWarning,
         stacklevel=3,
     )
-    if render:
-        if pixel_noise:
-            raise ValueError("pixel noise on rendered frames is not an observation model")
-        return "rendered"
-    if pixel_noise is not None and not (np.isfinite(pixel_noise) and pixel_noise >= 0):
-        raise ValueError(f"pixel_noise must be a std >= 0 in pixels, got {pixel_noise}")
-    return f"gaussian:{float(pixel_noise):g}" if pixel_noise else "exact"
+    return name

@@ -469,6 +469,21 @@ def make_observation(
     return OBSERVATION_MODELS[name](board, camera, num_envs, arg if sep else None)
 
 
+def legacy_observation(pixel_noise: float | None = None, render: bool | None = None) -> str:
+    """The observation model that reproduces 0.1's `pixel_noise=` / `render=` exactly: noise
+    on the current corners only (`gaussian:<px>:0`), rendering with 0.1's `subpix`
+    refinement. Used by the deprecated arguments and to read configs saved by 0.1."""
+    if render:
+        if pixel_noise:
+            raise ValueError("pixel noise on rendered frames is not an observation model")
+        return "rendered:subpix"
+    if not pixel_noise:
+        return "exact"
+    if not (np.isfinite(pixel_noise) and pixel_noise >= 0):
+        raise ValueError(f"pixel_noise must be a std >= 0 in pixels, got {pixel_noise}")
+    return f"gaussian:{float(pixel_noise):g}:0"
+
+
 def describe_observation(spec: str) -> dict:
     """What a run records about an observation model: its `to_dict()` (for `detector`, the
     calibrated parameters in force), without starting a renderer."""

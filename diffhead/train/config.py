@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from diffhead._config import DictConfig, check_fields
 from diffhead.adapters import DECODERS, ENCODERS
-from diffhead.sim.observation import check_observation
+from diffhead.sim.observation import check_observation, legacy_observation
 from diffhead.sim.sampling import SAMPLING_SETS
 
 OBJECTIVES = ("flow", "ddpm", "shortcut")
@@ -142,9 +142,8 @@ class TrainConfig(DictConfig):
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         """Strict, as every config; a run saved before observation models existed recorded
-        `pixel_noise` (std px, current corners only), read here as its nearest model."""
+        `pixel_noise` (std px, current corners only), read as the model that reproduces it."""
         if "pixel_noise" in d:
             d = dict(d)
-            noise = d.pop("pixel_noise")
-            d.setdefault("observation", f"gaussian:{noise:g}" if noise else "exact")
+            d.setdefault("observation", legacy_observation(d.pop("pixel_noise")))
         return super().from_dict(d)
