@@ -200,3 +200,15 @@ def test_a_model_built_for_another_world_is_refused():
     assert ServoEnv(4, observation=model).observation is model
     with pytest.raises(ValueError, match="built for 4 envs"):
         ServoEnv(3, observation=model)
+
+
+def test_pnp_pbvs_solves_a_goal_view_again_only_when_it_changes():
+    pytest.importorskip("cv2")
+    env = ServoEnv(3, "A", seed=4)
+    obs = env.reset()
+    controller = make_controller("pnp-pbvs")
+    first = controller.act(obs)
+    np.testing.assert_array_equal(controller.act(obs), first)
+    fresh = make_controller("pnp-pbvs")
+    obs = env.reset(mask=np.array([False, True, False]))  # a new goal for env 1 only
+    np.testing.assert_array_equal(controller.act(obs), fresh.act(obs))
