@@ -2,12 +2,15 @@ import numpy as np
 import pytest
 
 from diffhead.control import (
+    BOARD_CLEARANCE,
     CONTROLLERS,
     IBVS,
     PBVS,
     Expert,
+    board_plane,
     hybrid_points,
     image_point_interaction,
+    least_squares_twist,
     make_controller,
     pbvs_points,
     pbvs_pose,
@@ -173,3 +176,62 @@ def test_bad_controller_arguments_name_the_choices():
     obs.points = None
     with pytest.raises(ValueError, match="privileged ServoObs.points"):
         Expert().act(obs)
+
+
+def test_constrained_least_squares_is_the_qp_minimizer_on_the_boundary():
+    rng = np.random.default_rng(6)
+    P, P_star = _points(rng, B=4), _points(rng, B=4)
+    L, e = point3d_interaction(P), P - P_star
+    free = least_squares_twist(L, e, 2.0)
+    a = rng.normal(size=(4, 6))
+    b = np.einsum("bi,bi->b", a, free) + np.array([0.3, -0.3, 0.1, -0.1])  # 2 bind, 2 do not
+    xi = least_squares_twist(L, e, 2.0, constraint=(a, b))
+    held = np.einsum("bi,bi->b", a, xi)
+    np.testing.assert_allclose(held[[0, 2]], b[[0, 2]], atol=1e-10)  # binding: on the boundary
+    np.testing.assert_allclose(xi[[1, 3]], free[[1, 3]], atol=1e-12)  # slack: unchanged
+    # the KKT condition: the cost gradient at xi is parallel to a
+    Lf, ef = L.reshape(4, -1, 6), e.reshape(4, -1)
+    grad = np.einsum("bki,bk->bi", Lf, np.einsum("bki,bi->bk", Lf, xi) + 2.0 * ef)
+    for i in (0, 2):
+        along = grad[i] @ a[i] / (a[i] @ a[i]) * a[i]
+        np.testing.assert_allclose(grad[i], along, atol=1e-9 * np.abs(grad[i]).max())
+
+
+def test_board_plane_reads_the_camera_height_and_the_printed_side():
+    board = np.array([[-0.1, 0.1, 0], [0.1, 0.1, 0], [0.1, -0.1, 0], [-0.1, -0.1, 0.0]])
+    down = np.diag([1.0, -1.0, -1.0])  # camera looking down at the board
+    for R, h in ((down, 0.7), (down @ np.diag([-1.0, 1.0, -1.0]), -0.4)):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, [0.05, -0.02, h]
+        P = ((board - T[:3, 3]) @ T[:3, :3])[None]
+        n, d = board_plane(P)
+        np.testing.assert_allclose(d, [h], atol=1e-12)  # signed height above the printed face
+        np.testing.assert_allclose(n[0], R.T @ [0, 0, 1.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("law", ["paper", "hybrid"])
+def test_experts_turn_a_half_turn_goal_without_crossing_the_board(law):
+    """Set-A episode 89 (seed 0) asks for a 179 deg turn: the published point laws flip the
+    camera through the board plane, where the world loses the tag; with the barrier the camera
+    stays BOARD_CLEARANCE above the board and converges."""
+    from types import SimpleNamespace
+
+    from diffhead.bench import episodes
+    from diffhead.sim import ServoEnv
+
+    frozen = episodes("A", 100, 0)
+    one = SimpleNamespace(start=frozen.start[[89]], goal=frozen.goal[[89]])
+    for clearance in (None, BOARD_CLEARANCE):
+        env = ServoEnv(1, "A", seed=0, expert=Expert(law=law, clearance=clearance))
+        env.reset(episodes=one)
+        lowest = np.inf
+        while not env.done[0]:
+            _, info = env.step(env.expert())
+            lowest = min(lowest, env.T_wc[0, 2, 3])
+        if clearance is None:
+            assert info["feature_loss"][0] and lowest <= 0.0
+        else:
+            assert not info["feature_loss"][0] and lowest >= BOARD_CLEARANCE - 1e-9
+            assert info["te"][0] < 1e-3 and info["re"][0] < 0.1
+    with pytest.raises(ValueError, match="clearance"):
+        Expert(clearance=-0.1)

@@ -1,5 +1,6 @@
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -59,6 +60,24 @@ def test_feature_loss_freezes_the_env_until_reset():
     assert not obs.valid[0].all()
     obs = env.reset(mask=info["done"])
     assert not env.info()["done"].any() and env.steps[0] == 0 and np.all(env.steps[1:] == 2)
+
+
+@pytest.mark.parametrize("observation", ["exact", "gaussian:0.5", "detector"])
+def test_a_camera_below_the_board_loses_the_tag(observation):
+    """The mirror image of a Set-A start through the board plane (looking up at it) projects
+    every corner inside the image, mirrored; but it faces the board's back, so no corner is
+    valid and the first step ends the episode in a feature loss, as a renderer would."""
+    env = ServoEnv(1, "A", seed=0, observation=observation, max_lost_frames=1)
+    env.reset()
+    T = env.T_wc.copy()
+    M, flip_x = np.diag([1.0, 1.0, -1.0]), np.diag([-1.0, 1.0, 1.0])  # keeps det R = +1
+    T[0, :3, :3], T[0, :3, 3] = M @ T[0, :3, :3] @ flip_x, M @ T[0, :3, 3]
+    P = env.camera.to_camera(env.board.corners, T)
+    uv = env.camera.to_pixels(P[..., :2] / P[..., 2:])
+    assert np.all(P[..., 2] > 0.1) and env.camera.in_image(uv, 0.0).all()  # only the side fails
+    env.reset(episodes=SimpleNamespace(start=T, goal=env.T_wd))
+    obs, info = env.step(np.zeros((1, 6)))
+    assert info["feature_loss"][0] and not info["visible"][0] and not obs.valid[0].any()
 
 
 def test_timeout_after_max_steps():

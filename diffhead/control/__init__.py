@@ -3,14 +3,23 @@
 Every controller is a policy: `reset(mask=None)`, `act(obs: ServoObs) -> twist (B, 6)`.
 """
 
-from diffhead.control.defaults import DT, GAIN, HYBRID_IMAGE_WEIGHT, MAX_LOST_FRAMES, MAX_STEPS
+from diffhead.control.defaults import (
+    BOARD_CLEARANCE,
+    DT,
+    GAIN,
+    HYBRID_IMAGE_WEIGHT,
+    MAX_LOST_FRAMES,
+    MAX_STEPS,
+)
 from diffhead.control.laws import (
+    board_plane,
     hybrid_points,
     ibvs_points,
     image_point_interaction,
     least_squares_twist,
     pbvs_points,
     pbvs_pose,
+    plane_barrier,
     point3d_interaction,
 )
 from diffhead.control.policies import (
@@ -27,6 +36,7 @@ __all__ = [
     "CONTROLLERS",
     "DT",
     "GAIN",
+    "BOARD_CLEARANCE",
     "HYBRID_IMAGE_WEIGHT",
     "IBVS",
     "IMAGE_ONLY",
@@ -35,6 +45,7 @@ __all__ = [
     "PBVS",
     "PnPPBVS",
     "Expert",
+    "board_plane",
     "hybrid_points",
     "ibvs_points",
     "image_point_interaction",
@@ -42,5 +53,6 @@ __all__ = [
     "make_controller",
     "pbvs_points",
     "pbvs_pose",
+    "plane_barrier",
     "point3d_interaction",
 ]

@@ -12,6 +12,12 @@ Why these numbers (measured with benchmarks/classical.py, 640x480 f = 600 px, 0.
   Set-A episodes (a large tag near the image border swings a corner out while rotating);
   mu = 1.5 lost none of 3000 episodes (1000 per set, seed 1), mu = 1 lost 2 on Set A and mu >= 2
   starts to show IBVS-like local minima on Set C.
+* BOARD_CLEARANCE = 0.2 m: the experts keep the camera this far above the board's printed face
+  (`laws.plane_barrier`). The 3D-point laws answer a goal rotated by 150-180 deg about the
+  optical axis by flipping the camera through the board plane, where a real camera sees the
+  board's back (9 of 100 Set-A episodes for the hybrid expert, seed 0). 0.2 m is half the lowest
+  sampled camera height (0.4 m, every set); with it no episode crossed and none failed
+  (300 per set, seed 1).
 * MAX_LOST_FRAMES = 5: in rendered mode an episode fails when the tag is undetected for this
   many consecutive frames (0.25 s), tolerating single-frame detector drop-outs.
 """
@@ -20,4 +26,5 @@ DT = 0.05
 GAIN = 2.0
 MAX_STEPS = 200
 HYBRID_IMAGE_WEIGHT = 1.5
+BOARD_CLEARANCE = 0.2
 MAX_LOST_FRAMES = 5

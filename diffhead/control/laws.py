@@ -36,7 +36,11 @@ def image_point_interaction(x: np.ndarray, Z: np.ndarray) -> np.ndarray:
 
 
 def least_squares_twist(
-    L: np.ndarray, e: np.ndarray, gain: float, valid: np.ndarray | None = None
+    L: np.ndarray,
+    e: np.ndarray,
+    gain: float,
+    valid: np.ndarray | None = None,
+    constraint: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """xi = -gain * L^+ e, batched: L (B, N, k, 6) per-point interaction blocks, e (B, N, k)
     per-point errors, valid (B, N) bool or None (all valid). Returns (B, 6).
@@ -44,6 +48,11 @@ def least_squares_twist(
     Solved through the 6x6 normal equations (L^T L) xi = -gain L^T e; a batch whose normal
     matrix is singular (fewer than three independent valid points) falls back to the
     pseudo-inverse, which gives the minimum-norm twist.
+
+    constraint: (a (B, 6), b (B,)) or None: the twist must satisfy a . xi >= b. Where the
+    unconstrained twist violates it, the result is the exact minimizer of the same squared
+    error on the constraint's boundary, xi + (L^T L)^-1 a (b - a . xi) / (a^T (L^T L)^-1 a),
+    so the other error rows are kept as well as the constraint allows.
     """
     B = L.shape[0]
     L = L.reshape(B, -1, 6)
@@ -61,19 +70,64 @@ def least_squares_twist(
             raise np.linalg.LinAlgError
     except np.linalg.LinAlgError:
         xi = (np.linalg.pinv(L) @ e[..., None])[..., 0]
-    return -gain * xi
+    xi = -gain * xi
+    if constraint is not None:
+        xi = _enforce(xi, A, *constraint)
+    return xi
+
+
+def _enforce(xi: np.ndarray, A: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Move twists xi (B, 6) that violate a . xi >= b onto the boundary, in the metric of the
+    normal matrix A (B, 6, 6) (see `least_squares_twist`)."""
+    short = b - np.einsum("bi,bi->b", a, xi)
+    if not np.any(short > 0):
+        return xi
+    Ainv_a = (np.linalg.pinv(A) @ a[..., None])[..., 0]
+    denom = np.einsum("bi,bi->b", a, Ainv_a)
+    step = np.where((short > 0) & (denom > 0), short / np.where(denom > 0, denom, 1.0), 0.0)
+    return xi + step[:, None] * Ainv_a
+
+
+def board_plane(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The board's plane seen from the camera: (n (B, 3), d (B,)) from board corners P (B, N, 3)
+    in the camera frame, in the board's order (tag by tag TL, TR, BR, BL; the first tag is used).
+    n is the unit normal out of the printed face, d the camera centre's signed distance to the
+    plane (m): d > 0 on the printed side, where the tag can be seen."""
+    P = np.asarray(P, dtype=np.float64)
+    tl, tr, bl = P[:, 0], P[:, 1], P[:, 3]
+    n = np.cross(bl - tl, tr - tl)
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return n, -np.einsum("bi,bi->b", n, tl)
+
+
+def plane_barrier(P: np.ndarray, clearance: float, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """A control barrier that keeps the camera `clearance` metres above the board's printed face:
+    the constraint (a, b) of `least_squares_twist` for n . v >= -rate (d - clearance), with
+    (n, d) = `board_plane(P)`. The camera centre moves by v dt along its own frame, so d changes
+    by n . v dt and the gap d - clearance shrinks by at most the factor (1 - rate dt) per step:
+    it never reaches zero for rate dt < 1. Returns a (B, 6), b (B,)."""
+    n, d = board_plane(P)
+    a = np.concatenate([n, np.zeros_like(n)], axis=-1)
+    return a, -rate * (d - clearance)
 
 
 def pbvs_points(
-    P: np.ndarray, P_star: np.ndarray, gain: float, valid: np.ndarray | None = None
+    P: np.ndarray,
+    P_star: np.ndarray,
+    gain: float,
+    valid: np.ndarray | None = None,
+    clearance: float | None = None,
 ) -> np.ndarray:
     """The paper's expert (DiffusionVS eq. 10): xi = -gain L_P^+ (P - P*).
 
     P: (B, N, 3) target points in the current camera frame (m); P_star: (B, N, 3) the same
-    points in the desired camera frame; gain in 1/s. Returns (B, 6).
+    points in the desired camera frame; gain in 1/s. clearance: None, or keep the camera this
+    many metres above the board's printed face (`plane_barrier` at rate gain; P must then be
+    board corners in the board's order). Returns (B, 6).
     """
     P, P_star = np.asarray(P, dtype=np.float64), np.asarray(P_star, dtype=np.float64)
-    return least_squares_twist(point3d_interaction(P), P - P_star, gain, valid)
+    barrier = None if clearance is None else plane_barrier(P, clearance, gain)
+    return least_squares_twist(point3d_interaction(P), P - P_star, gain, valid, barrier)
 
 
 def pbvs_pose(T_dc: np.ndarray, gain: float) -> np.ndarray:
@@ -107,6 +161,7 @@ def hybrid_points(
     gain: float,
     image_weight: float,
     valid: np.ndarray | None = None,
+    clearance: float | None = None,
 ) -> np.ndarray:
     """The visibility-keeping expert: the paper's 3D-point law with image-error rows stacked in.
 
@@ -116,7 +171,7 @@ def hybrid_points(
     dimensionless. Both error terms vanish at the goal, so the fixed point is unchanged; the
     image rows pull the points toward straight image paths, which stay inside the (convex)
     image, where the 3D-point law can swing a corner out near the border. P, P_star (B, N, 3)
-    in the current / desired camera frames. Returns (B, 6).
+    in the current / desired camera frames; clearance as in `pbvs_points`. Returns (B, 6).
     """
     P, P_star = np.asarray(P, dtype=np.float64), np.asarray(P_star, dtype=np.float64)
     Z = P[..., 2]
@@ -126,4 +181,5 @@ def hybrid_points(
         [point3d_interaction(P), image_point_interaction(x, Z) * scale[..., None]], axis=-2
     )
     e = np.concatenate([P - P_star, (x - x_star) * scale], axis=-1)
-    return least_squares_twist(L, e, gain, valid)
+    barrier = None if clearance is None else plane_barrier(P, clearance, gain)
+    return least_squares_twist(L, e, gain, valid, barrier)

@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from diffhead.control.defaults import GAIN, HYBRID_IMAGE_WEIGHT
+from diffhead.control.defaults import BOARD_CLEARANCE, GAIN, HYBRID_IMAGE_WEIGHT
 from diffhead.control.laws import (
     hybrid_points,
     ibvs_points,
@@ -57,20 +57,30 @@ class Expert(_Stateless):
     law="hybrid" (default): `laws.hybrid_points`, the paper's law plus image-error rows that
     keep the tag in view (meets the 99% bar on every set, see `control.defaults`).
     law="paper": the paper's `-gain L_P^+ (P - P*)` exactly (`laws.pbvs_points`).
+    clearance: both laws keep the camera this many metres above the board's printed face
+    (`laws.plane_barrier`; None: no barrier, the law as published, which can fly the camera
+    through the board plane on goals rotated by nearly 180 deg).
     """
 
     def __init__(
-        self, gain: float = GAIN, law: str = "hybrid", image_weight: float = HYBRID_IMAGE_WEIGHT
+        self,
+        gain: float = GAIN,
+        law: str = "hybrid",
+        image_weight: float = HYBRID_IMAGE_WEIGHT,
+        clearance: float | None = BOARD_CLEARANCE,
     ) -> None:
         if law not in EXPERT_LAWS:
             raise ValueError(f"unknown expert law {law!r}; choose one of {', '.join(EXPERT_LAWS)}")
+        if clearance is not None and not (np.isfinite(clearance) and clearance >= 0):
+            raise ValueError(f"clearance must be None or metres >= 0, got {clearance!r}")
         self.gain, self.law, self.image_weight = float(gain), law, float(image_weight)
+        self.clearance = None if clearance is None else float(clearance)
 
     def twist(self, P: np.ndarray, P_star: np.ndarray) -> np.ndarray:
-        """The law on points P, P_star (B, N, 3) in the current / desired camera frames."""
+        """The law on board corners P, P_star (B, N, 3) in the current / desired camera frames."""
         if self.law == "paper":
-            return pbvs_points(P, P_star, self.gain)
-        return hybrid_points(P, P_star, self.gain, self.image_weight)
+            return pbvs_points(P, P_star, self.gain, clearance=self.clearance)
+        return hybrid_points(P, P_star, self.gain, self.image_weight, clearance=self.clearance)
 
     def act(self, obs: ServoObs) -> np.ndarray:
         _require(obs, "points", "points_star")
@@ -78,7 +88,7 @@ class Expert(_Stateless):
 
     def __repr__(self) -> str:
         extra = f", image_weight={self.image_weight}" if self.law == "hybrid" else ""
-        return f"Expert(gain={self.gain}, law={self.law!r}{extra})"
+        return f"Expert(gain={self.gain}, law={self.law!r}{extra}, clearance={self.clearance})"
 
 
 class IBVS(_Stateless):

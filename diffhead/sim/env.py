@@ -9,7 +9,7 @@ costs). The goal corners go through the same model as the current ones.
 Episode end (`done = feature_loss | timeout`):
 * models that never miss a corner in the image (exact, gaussian): a feature loss is any corner
   leaving the image (outside the pixel area, or less than MIN_DEPTH in front of the camera)
-  after a step;
+  or the camera reaching the back of the board (at or below the board plane) after a step;
 * models that can miss (rendered, detector): a feature loss is `max_lost_frames` consecutive
   frames in which some corner was not detected (a frame where the tag is not found gives
   `valid = False` for its points);
@@ -34,11 +34,11 @@ from diffhead.sim.camera import Camera
 from diffhead.sim.observation import (
     ObservationModel,
     RenderedObservation,
-    in_view,
     legacy_observation,
     make_observation,
 )
 from diffhead.sim.sampling import SamplingSet, get_sampling_set
+from diffhead.sim.visibility import in_view
 
 
 class PosePairs(Protocol):
@@ -214,7 +214,7 @@ class ServoEnv:
         self._steps[idx] = 0
         self._lost_run[idx] = 0
         self._feature_loss[idx] = False
-        self._visible[idx] = self._in_view(P).all(axis=-1)
+        self._visible[idx] = in_view(P, self._camera).all(axis=-1)
         self._te[idx], self._re[idx] = pose_errors(start, goal)
         self._has_reset = True
         return self.observe()
@@ -239,8 +239,7 @@ class ServoEnv:
         moved = self._T_wc @ se3_exp(twist * self.dt)
         T_wc = np.where(active[:, None, None], moved, self._T_wc)
         P = self._camera.to_camera(self._corners, T_wc)
-        in_view = self._in_view(P)
-        visible = in_view.all(axis=-1)
+        visible = in_view(P, self._camera).all(axis=-1)
         lost_run, feature_loss = self._lost_run, self._feature_loss
         idx = np.flatnonzero(active)
         frame, ok = self._hist[:, -1].copy(), self._valid.copy()
@@ -335,10 +334,6 @@ class ServoEnv:
             start[rows] = sampling.sample(len(rows), rng, self._board, self._camera)
             goal[rows] = sampling.sample(len(rows), rng, self._board, self._camera)
         return start, goal
-
-    def _in_view(self, P: np.ndarray) -> np.ndarray:
-        """(k, N) bool: point in front (>= MIN_DEPTH) and inside the image."""
-        return in_view(P, self._camera)
 
 
 def _legacy_observation(

@@ -33,7 +33,7 @@ import numpy as np
 from diffhead.sim.board import TagBoard
 from diffhead.sim.camera import Camera
 from diffhead.sim.detect import DEFAULT_REFINE, REFINE_METHODS
-from diffhead.sim.sampling import MIN_DEPTH
+from diffhead.sim.visibility import MIN_DEPTH, facing, in_view
 
 DETECTOR_MODEL_FILE = "detector_model.json"
 """The shipped calibration of the `detector` model, in the package's `assets/` folder."""
@@ -85,15 +85,6 @@ class ObservationModel:
 
     def close(self) -> None:
         """Release what the model holds (renderer clients); idempotent."""
-
-
-def in_view(P: np.ndarray, camera: Camera, margin: float = 0.0) -> np.ndarray:
-    """(k, N) bool: camera-frame point P (k, N, 3) is >= MIN_DEPTH in front and projects at
-    least `margin` px inside the image."""
-    z = P[..., 2]
-    safe = np.where(z > MIN_DEPTH, z, 1.0)
-    uv = camera.to_pixels(P[..., :2] / safe[..., None])
-    return (z >= MIN_DEPTH) & camera.in_image(uv, margin)
 
 
 class ExactObservation(ObservationModel):
@@ -260,7 +251,7 @@ class DetectorObservation(ObservationModel):
         uv = self.camera.to_pixels(P[..., :2] / np.where(front, P[..., 2], 1.0)[..., None])
         tags = uv.reshape(len(uv), -1, 4, 2)
         side = np.linalg.norm(np.roll(tags, -1, axis=2) - tags, axis=-1).mean(-1)  # (k, tags)
-        inside = self.camera.in_image(uv, p.border_px) & front
+        inside = self.camera.in_image(uv, p.border_px) & front & facing(P)
         seen = inside.reshape(len(uv), -1, 4).all(-1) & (side >= p.min_side_px)
         ok = np.repeat(seen, 4, axis=1)
         x = self.camera.normalize(uv + self.error_px(idx, uv))

@@ -17,14 +17,13 @@ import numpy as np
 
 from diffhead.sim.board import TagBoard
 from diffhead.sim.camera import Camera
+from diffhead.sim.visibility import MIN_DEPTH as MIN_DEPTH  # where it was first defined
+from diffhead.sim.visibility import in_view
 
 SAMPLE_MARGIN_PX = 20.0
 """Every corner of a sampled start or goal is this many pixels inside the image border, so
 the tag's white quiet zone is mostly in view and the detector finds the tag in rendered mode
 (FIELD-NOTES: a quiet zone within ~15 px of the edge loses detections)."""
-
-MIN_DEPTH = 0.1
-"""Every sampled corner is at least this far (m) in front of the camera."""
 
 R_TOP_DOWN = np.diag([1.0, -1.0, -1.0])
 """Reference orientation R_wc at yaw 0: looking straight down at the board."""
@@ -84,12 +83,8 @@ class SamplingSet:
 def visible_poses(
     T_wc: np.ndarray, board: TagBoard, camera: Camera, margin: float = SAMPLE_MARGIN_PX
 ) -> np.ndarray:
-    """(B,) bool: every board corner is in front (>= MIN_DEPTH) and `margin` px inside."""
-    p = camera.to_camera(board.corners, T_wc)
-    z = p[..., 2]
-    safe = np.where(z > MIN_DEPTH, z, 1.0)
-    uv = camera.to_pixels(p[..., :2] / safe[..., None])
-    return np.all((z >= MIN_DEPTH) & camera.in_image(uv, margin), axis=-1)
+    """(B,) bool: every board corner is seen (`visibility.in_view`) `margin` px inside."""
+    return in_view(camera.to_camera(board.corners, T_wc), camera, margin).all(axis=-1)
 
 
 def _rot_x(a: np.ndarray) -> np.ndarray:
