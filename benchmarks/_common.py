@@ -8,28 +8,42 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def write_result(name: str, payload: dict) -> Path:
-    """Write benchmarks/results/<name>.json with the machine and versions alongside."""
-    RESULTS.mkdir(exist_ok=True)
-    payload = {
+def write_result(
+    name: str, payload: dict, *, out: str | Path | None = None, key: str | None = None
+) -> Path:
+    """Write one benchmark's results as JSON, with the benchmark name, the time and the machine.
+
+    The file is `out` (default benchmarks/results/<name>.json). The record is
+    {"benchmark": name, "when": local time, "machine": {python, torch, numpy, cpu, threads},
+    **payload}. With `key`, the record becomes that key of the file and every other key
+    already in the file is kept (a second script adding its part to a first script's file).
+    """
+    path = Path(out) if out is not None else RESULTS / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {
         "benchmark": name,
         "when": time.strftime("%Y-%m-%d %H:%M:%S"),
         "machine": {
             "python": platform.python_version(),
             "torch": torch.__version__,
+            "numpy": np.__version__,
             "cpu": platform.processor() or platform.machine(),
             "threads": torch.get_num_threads(),
         },
         **payload,
     }
-    path = RESULTS / f"{name}.json"
-    path.write_text(json.dumps(payload, indent=2) + "\n")
-    print(f"wrote {path}")
+    if key is not None:
+        whole = json.loads(path.read_text()) if path.is_file() else {}
+        whole[key] = record
+        record = whole
+    path.write_text(json.dumps(record, indent=2) + "\n")
+    print(f"wrote {path}" + (f" (key {key})" if key is not None else ""))
     return path
 
 

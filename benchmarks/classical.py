@@ -9,10 +9,10 @@ starts from. Writes benchmarks/results/classical.json and prints markdown tables
 
 from __future__ import annotations
 
-import json
 import math
 import time
-from pathlib import Path
+
+from _common import write_result
 
 from diffhead.bench import evaluate
 from diffhead.control import CONTROLLERS, DT, GAIN, MAX_STEPS, PBVS, Expert, make_controller
@@ -76,14 +76,9 @@ def main() -> None:
         f"PBVS: true pose. {TRIALS} episodes per set, seed {SEED}, dt {DT} s, gain {GAIN}, "
         f"max {MAX_STEPS} steps. Wall time {time.perf_counter() - t0:.1f} s."
     )
-    path = Path(__file__).parent / "results" / "classical.json"
-    path.parent.mkdir(exist_ok=True)
-    path.write_text(
-        json.dumps(
-            {"trials": TRIALS, "seed": SEED, "results": results, "markdown": table}, indent=1
-        )
+    write_result(
+        "classical", {"trials": TRIALS, "seed": SEED, "results": results, "markdown": table}
     )
-    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -27,13 +27,17 @@ CNS training trajectory starts) over `--states` states, and closed-loop rollouts
 network drives the camera with CNS's control period dt = 1/50 s (memory carried), reporting
 the cosine over every visited state.
 
+The teacher (`control.pbvs_pose`, which is CNS's `pbvs_straight`), the camera transform, the
+rotations, the integration and the pose errors are the library's. Only CNS's own parts stay
+here: its scene and camera samplers (settings in `diffhead.bench.paper.CNS_POINT_ENV`) and its
+distance prior.
+
     .venv/bin/python benchmarks/cns_oracle.py            # -> benchmarks/results/cns_oracle.json
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -41,7 +45,9 @@ import numpy as np
 import torch
 
 from diffhead.backbones import GraphVS
-from diffhead.geometry import pose_errors, se3_exp, se3_inv, so3_log
+from diffhead.bench.paper import CNS_POINT_ENV
+from diffhead.control import pbvs_pose
+from diffhead.geometry import pose_errors, se3_exp, se3_inv, so3_exp
 from diffhead.sim.board import BOARD_PRESETS
 from diffhead.sim.camera import Camera
 from diffhead.sim.sampling import SAMPLING_SETS
@@ -49,21 +55,18 @@ from diffhead.sim.sampling import SAMPLING_SETS
 ROOT = Path(__file__).resolve().parents[1]
 CNS_WEIGHTS = ROOT.parent / "shared/cns/cns_state_dict.pth"
 RESULTS = ROOT / "benchmarks/results/cns_oracle.json"
-DT = 1.0 / 50.0  # CNS's control period (s)
+SCENE, GOAL, START = CNS_POINT_ENV["scene"], CNS_POINT_ENV["goal"], CNS_POINT_ENV["start"]
+DT = CNS_POINT_ENV["control"]["dt_s"]
+CAMERA = Camera()  # for `to_camera` only (no intrinsics: the network sees normalized points)
 
 
 # ---------------------------------------------------------------- the teacher and the metric
 
 
-def pbvs_teacher(T_dc: np.ndarray) -> np.ndarray:
-    """Straight-line PBVS twist (B, 6): v = -R^T t, w = -theta u, for T_dc (B, 4, 4)."""
-    R, t = T_dc[:, :3, :3], T_dc[:, :3, 3]
-    v = -np.einsum("bji,bj->bi", R, t)
-    return np.concatenate([v, -so3_log(R)], axis=-1)
-
-
 def distance_prior(points_star: np.ndarray) -> np.ndarray:
-    """(B,) distance from the goal camera to the centre of the points (CNS's tPo_norm)."""
+    """(B,) distance d (m) from the goal camera to the centre of the points_star (B, N, 3):
+    CNS's tPo_norm (`supervisor_vel` in cns/sim/supervisor.py, which divides by d + 1e-7),
+    in float64; the network's `encoder.twist_scale` computes the same d from float32 points."""
     return np.linalg.norm(points_star.mean(axis=1), axis=-1)
 
 
@@ -101,11 +104,9 @@ def summarize(parts: list[dict[str, np.ndarray]]) -> dict[str, float]:
 
 
 def _rot(axis: int, angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    i, j = [k for k in range(3) if k != axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
+    """(3, 3) rotation by `angle` (rad) about the x, y or z axis (0, 1, 2), drawn as CNS draws
+    its perturbations (`Rotation.from_rotvec(axis * angle)`)."""
+    return so3_exp(angle * np.eye(3)[axis])
 
 
 def _in_disc(n: int, radius: float, rng: np.random.Generator) -> np.ndarray:
@@ -114,7 +115,9 @@ def _in_disc(n: int, radius: float, rng: np.random.Generator) -> np.ndarray:
     return np.stack([r * np.cos(ang), r * np.sin(ang)], axis=-1)
 
 
-def _uniform_cylinder(n: int, rng: np.random.Generator, r: float = 0.2, h: float = 0.1):
+def _uniform_cylinder(
+    n: int, rng: np.random.Generator, r: float = SCENE["radius_m"], h: float = SCENE["height_m"]
+):
     """n points uniform in the cylinder; for n < 32 resample until the points span the plane
     (smaller principal spread of x, y >= r / 4: our stand-in for CNS's collinearity check)."""
     while True:
@@ -123,7 +126,13 @@ def _uniform_cylinder(n: int, rng: np.random.Generator, r: float = 0.2, h: float
             return p
 
 
-def _clustered(n: int, k: int, rng: np.random.Generator, r: float = 0.2, h: float = 0.1):
+def _clustered(
+    n: int,
+    k: int,
+    rng: np.random.Generator,
+    r: float = SCENE["radius_m"],
+    h: float = SCENE["height_m"],
+):
     """n points in k small flat ellipses placed in the cylinder, randomly tilted."""
     sizes = np.ones(k, dtype=int) + np.bincount(rng.integers(0, k, n - k), minlength=k)
     centres = _uniform_cylinder(k, rng, r, h)
@@ -144,7 +153,8 @@ def _clustered(n: int, k: int, rng: np.random.Generator, r: float = 0.2, h: floa
 
 def cns_points(rng: np.random.Generator) -> np.ndarray:
     """A CNS-like scene: (N, 3) world points, N uniform in 4..512."""
-    n = int(rng.integers(4, 513))
+    lo, hi = SCENE["points"]
+    n = int(rng.integers(lo, hi + 1))
     if n < 20 or rng.uniform() < 0.5:
         return _uniform_cylinder(n, rng)
     n_uniform = int(round(0.2 * n))
@@ -152,9 +162,18 @@ def cns_points(rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([_uniform_cylinder(n_uniform, rng), _clustered(n - n_uniform, k, rng)])
 
 
-def cns_pose(rng: np.random.Generator, phi: tuple[float, float], rz: float, rxy: float):
-    """T_wc (4, 4) on a sphere around the origin looking at it (CNS's camera sampler)."""
-    r = rng.uniform(0.5, 0.9)
+def cns_pose(
+    rng: np.random.Generator,
+    phi: tuple[float, float],
+    rz: float,
+    rxy: float,
+    r_m: tuple[float, float] = GOAL["r_m"],
+):
+    """T_wc (4, 4) on a sphere around the origin looking at it: CNS's camera sampler
+    (`sample_camera_pose` in cns/sim/sampling.py, with its own look-at frame), radius in r_m
+    (m), elevation in phi (deg), then rotations about the camera's z, y, x axes of at most
+    rz, rxy, rxy deg."""
+    r = rng.uniform(*r_m)
     theta = rng.uniform(-np.pi, np.pi)
     z = rng.uniform(np.sin(np.radians(phi[0])), np.sin(np.radians(phi[1])))
     el = np.arcsin(z)
@@ -173,40 +192,45 @@ def cns_pose(rng: np.random.Generator, phi: tuple[float, float], rz: float, rxy:
     return T
 
 
+def cns_camera(rng: np.random.Generator, spec: dict) -> np.ndarray:
+    """`cns_pose` with CNS's settings for the goal or the start camera (`CNS_POINT_ENV`; its
+    y and x bounds are equal)."""
+    return cns_pose(rng, spec["elevation_deg"], spec["rz_deg"], spec["rx_deg"], spec["r_m"])
+
+
 def cns_episode(rng: np.random.Generator):
     """(points (N, 3), T_w_start, T_w_goal) of one CNS-like episode."""
     pts = cns_points(rng)
-    goal = cns_pose(rng, (70, 90), rz=15, rxy=5)
-    start = cns_pose(rng, (30, 90), rz=60, rxy=10)
+    goal = cns_camera(rng, GOAL)
+    start = cns_camera(rng, START)
     return pts, start, goal
 
 
 # ---------------------------------------------------------------- observations and rollouts
 
 
-def _in_camera(points_w: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
-    """(B, N, 3) camera-frame points of world points (N, 3) for poses (B, 4, 4)."""
-    R, t = T_wc[:, :3, :3], T_wc[:, :3, 3]
-    return np.einsum("bji,bnj->bni", R, points_w[None] - t[:, None])
-
-
 def make_obs(points_w: np.ndarray, T_wc: np.ndarray, T_wd: np.ndarray, valid: np.ndarray):
-    """GraphVS obs dict (torch) and the teacher (B, 6) in the normalized space."""
-    p_cur, p_des = _in_camera(points_w, T_wc), _in_camera(points_w, T_wd)
+    """GraphVS obs dict (torch) and the teacher (B, 6) in the normalized space: CNS's
+    straight-line PBVS (`pbvs_straight` in cns/sim/supervisor.py, `control.pbvs_pose` at gain
+    1) from T_dc, linear part divided by the distance prior d. Every point is seen, wherever it
+    projects (CNS's point scenes have no image border)."""
+    p_cur, p_des = CAMERA.to_camera(points_w, T_wc), CAMERA.to_camera(points_w, T_wd)
     obs = {
         "current": torch.from_numpy(p_cur[..., :2] / p_cur[..., 2:])[:, None].float(),
         "desired": torch.from_numpy(p_des[..., :2] / p_des[..., 2:]).float(),
         "valid": torch.from_numpy(valid),
         "points_star": torch.from_numpy(p_des).float(),
     }
-    teacher = pbvs_teacher(se3_inv(T_wd) @ T_wc)
+    teacher = pbvs_pose(se3_inv(T_wd) @ T_wc, 1.0)
     teacher[:, :3] /= distance_prior(p_des)[:, None]
     return obs, teacher
 
 
 def rollout(net: GraphVS, points_w, T_wc, T_wd, valid, steps: int):
-    """Closed loop: the network drives (T_wc <- T_wc exp(xi dt)). Returns the metrics at every
-    step (a list of `compare` dicts) and the final poses (B, 4, 4)."""
+    """Closed loop: the network drives (T_wc <- T_wc exp(xi dt), this library's integration;
+    CNS's `PointEnv.action` applies R exp(w dt) and v dt separately, which differs at second
+    order in dt). Returns the metrics at every step (a list of `compare` dicts) and the final
+    poses (B, 4, 4)."""
     state, out = None, []
     for _ in range(steps):
         obs, teacher = make_obs(points_w, T_wc, T_wd, valid)
@@ -260,7 +284,7 @@ def run_cns(net: GraphVS, states: int, rollouts: int, steps: int, frac: float, s
 def _board_result(net, board, start, goal, steps: int) -> dict:
     valid = np.ones((len(start), board.num_points), dtype=bool)
     traj, end = rollout(net, board.corners, start, goal, valid, steps)
-    angle = np.degrees(np.linalg.norm(so3_log((se3_inv(goal) @ start)[:, :3, :3]), axis=-1))
+    _, angle = pose_errors(start, goal)  # deg
     bins = {}
     for lo, hi in [(0, 30), (30, 60), (60, 90), (90, 180.1)]:
         sel = (angle >= lo) & (angle < hi)
@@ -280,7 +304,7 @@ def _board_result(net, board, start, goal, steps: int) -> dict:
 
 def run_set_a(net: GraphVS, states: int, steps: int, seed: int):
     rng = np.random.default_rng(seed)
-    board, camera = BOARD_PRESETS["grid2x2"], Camera()
+    board, camera = BOARD_PRESETS["grid2x2"], CAMERA
     sampler = SAMPLING_SETS["A"]
     start = sampler.sample(states, rng, board, camera)
     goal = sampler.sample(states, rng, board, camera)
@@ -294,12 +318,15 @@ def run_set_a(net: GraphVS, states: int, steps: int, seed: int):
 def run_board_cns_poses(net: GraphVS, states: int, steps: int, seed: int):
     """The 2x2 board's 16 corners seen from CNS's start and goal poses (the diagnosis)."""
     rng = np.random.default_rng(seed)
-    goal = np.stack([cns_pose(rng, (70, 90), rz=15, rxy=5) for _ in range(states)])
-    start = np.stack([cns_pose(rng, (30, 90), rz=60, rxy=10) for _ in range(states)])
+    goal = np.stack([cns_camera(rng, GOAL) for _ in range(states)])
+    start = np.stack([cns_camera(rng, START) for _ in range(states)])
     return _board_result(net, BOARD_PRESETS["grid2x2"], start, goal, steps)
 
 
 def main() -> None:
+    # here, not at the top: tests load this module by path, without benchmarks/ on sys.path
+    from _common import write_result
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", type=Path, default=CNS_WEIGHTS)
     ap.add_argument("--states", type=int, default=1000)
@@ -322,15 +349,13 @@ def main() -> None:
         "board_cns_poses": run_board_cns_poses(net, args.states, args.steps, args.seed + 3),
     }
     result["seconds"] = round(time.perf_counter() - t0, 1)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
     for dom in ("cns", "cns_missing", "set_a", "board_cns_poses"):
         c, cl = result[dom]["cold"], result[dom]["closed_loop"]
         print(
             f"{dom:12s} cold cos {c['cos_mean']:.3f} (median {c['cos_median']:.3f}, "
             f"n={c['n']})  closed-loop cos {cl['cos_mean']:.3f} (n={cl['n']})"
         )
-    print(f"wrote {args.out}")
+    write_result("cns_oracle", result, out=args.out)
 
 
 if __name__ == "__main__":

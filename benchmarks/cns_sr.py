@@ -12,11 +12,11 @@ from cns_oracle.py, are kept).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import torch
+from _common import RESULTS, write_result
 
 from diffhead.adapters import graphvs_policy
 from diffhead.backbones.graphvs import GraphVS
@@ -25,7 +25,6 @@ from diffhead.sim import BOARD_PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
 CNS_WEIGHTS = ROOT.parent / "shared/cns/cns_state_dict.pth"
-RESULTS = ROOT / "benchmarks/results/cns_oracle.json"
 
 
 def main() -> None:
@@ -34,7 +33,7 @@ def main() -> None:
     ap.add_argument("--sets", nargs="+", default=["A", "B", "C"])
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--out", type=Path, default=RESULTS / "cns_oracle.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
     net = GraphVS.from_cns_state_dict(args.weights).eval()
@@ -49,8 +48,7 @@ def main() -> None:
             f"{100 * report.sr_paper:.0f}%, feature losses {report.feature_losses}, "
             f"median final TE {100 * sorted(report.te)[len(report.te) // 2]:.1f} cm"
         )
-    result = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    result["sr_our_world"] = {
+    sr_our_world = {
         "policy": "GraphVS.from_cns_state_dict as a ServoPolicy (horizon 1, memory carried)",
         "board": BOARD_PRESETS["grid2x2"].to_dict(),
         "trials": args.trials,
@@ -59,8 +57,7 @@ def main() -> None:
         "sets": per_set,
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out} (key sr_our_world)")
+    write_result("cns_sr", sr_our_world, out=args.out, key="sr_our_world")
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from diffhead.bench import evaluate
 from diffhead.bench.episodes import episodes
 from diffhead.control import PnPPBVS
 from diffhead.control.pnp import board_poses
-from diffhead.geometry import rotation_angle, se3_exp
+from diffhead.geometry import rotation_angle, se3_exp, se3_inv
 from diffhead.sim import Camera, TagBoard
 from diffhead.sim.detect import DEFAULT_REFINE, TagDetector
 from diffhead.sim.render import PyBulletScene
@@ -51,7 +51,7 @@ def open_loop(refine: str, supersample: int, goals: np.ndarray, rng: np.random.G
                 T_cb, solved = board_poses(camera.normalize(uv)[None], ok[None], board.corners)
                 if not solved[0]:
                     break
-                views.append((T_cb[0], np.linalg.inv(pose)))  # estimated / true board-in-camera
+                views.append((T_cb[0], se3_inv(pose)))  # estimated / true board-in-camera
             if len(views) < 2:
                 continue
             (est1, true1), (est2, true2) = views
@@ -59,8 +59,8 @@ def open_loop(refine: str, supersample: int, goals: np.ndarray, rng: np.random.G
             pnp_mm.append(1e3 * np.sqrt(((P_est - P_true) ** 2).sum(-1).mean()))
             pnp_deg.append(np.rad2deg(rotation_angle((est1[:3, :3].T @ true1[:3, :3])[None]))[0])
             # the camera's move seen in the first camera's frame: T_c1c2 = T_c1b T_c2b^-1
-            move_est = (est1 @ np.linalg.inv(est2))[:3, 3]
-            move_true = (true1 @ np.linalg.inv(true2))[:3, 3]
+            move_est = (est1 @ se3_inv(est2))[:3, 3]
+            move_true = (true1 @ se3_inv(true2))[:3, 3]
             move_err.append(1e3 * np.linalg.norm(move_est - move_true))
     move_err = np.array(move_err)
     return {

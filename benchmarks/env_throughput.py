@@ -6,12 +6,9 @@ benchmarks/results/env_throughput.json. Target: >= 100,000 env-steps/s at 4096 e
 
 from __future__ import annotations
 
-import json
-import platform
 import time
-from pathlib import Path
 
-import numpy as np
+from _common import write_result
 
 from diffhead.sim import ServoEnv
 
@@ -50,20 +47,14 @@ def main() -> None:
             f"{r['num_envs']:5d} envs: {r['env_steps_per_s']:12,.0f} env-steps/s "
             f"({r['ms_per_iteration']:.2f} ms per batched step)"
         )
-    out = {
-        "what": "ServoEnv analytic mode, Set A, default Expert acting, done envs reset by mask",
-        "machine": {
-            "cpu": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-            "numpy": np.__version__,
+    write_result(
+        "env_throughput",
+        {
+            "what": "ServoEnv analytic mode, Set A, default Expert acting, done envs reset by mask",
+            "target_env_steps_per_s_at_4096": 100_000,
+            "results": rows,
         },
-        "target_env_steps_per_s_at_4096": 100_000,
-        "results": rows,
-    }
-    path = Path(__file__).parent / "results" / "env_throughput.json"
-    path.parent.mkdir(exist_ok=True)
-    path.write_text(json.dumps(out, indent=1))
-    print(f"wrote {path}")
+    )
 
 
 if __name__ == "__main__":

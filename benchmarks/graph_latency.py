@@ -15,19 +15,17 @@ depend on them).
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 from pathlib import Path
 
 import torch
-from _common import median_ms
+from _common import median_ms, write_result
 
 from diffhead.adapters import graphdiffvs, obs_to_tensors
 from diffhead.backbones.graphvs import GraphVS
+from diffhead.bench.paper import TABLE_IV_MS
 from diffhead.sim import ServoEnv
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks/results/graph_latency.json"
-PAPER_MS = {"encoder": 1.24, "backbone": 1.39, "diffusion": 7.58}
 WARMUP = 50  # calls before timing each part
 
 
@@ -75,18 +73,15 @@ def main() -> None:
         "board": "grid2x2 (16 corners)",
         "reps": args.reps,
         "torch": torch.__version__,
-        "machine": platform.processor() or platform.machine(),
-        "paper_table4_ms": PAPER_MS,
+        "paper_table4_ms": TABLE_IV_MS,
         "target_total_ms_graphdiffvs": 3.0,
         **measure(args.reps, args.seed),
     }
     result["graphdiffvs_within_target"] = result["graphdiffvs"]["ms"]["total"] <= 3.0
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
     for name in ("graphvs", "graphdiffvs"):
         ms = result[name]["ms"]
         print(f"{name:12s} " + "  ".join(f"{k} {v:.3f} ms" for k, v in ms.items()))
-    print(f"wrote {args.out}")
+    write_result("graph_latency", result, out=args.out)
 
 
 if __name__ == "__main__":

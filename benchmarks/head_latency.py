@@ -10,14 +10,11 @@ measured in this run (target <= 1.30). Medians over many repetitions.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import statistics
 import time
-from pathlib import Path
 
 import torch
-from _common import median_ms
+from _common import RESULTS, median_ms, write_result
 
 from diffhead import DiffusionHead, RegressionHead
 
@@ -51,7 +48,7 @@ def paired_median_ms(fn, bare, steps: int, reps: int) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results/head_latency.json"))
+    parser.add_argument("--out", default=str(RESULTS / "head_latency.json"))
     args = parser.parse_args()
     scale = 0.2 if args.quick else 1.0
     torch.set_num_threads(1)
@@ -121,19 +118,11 @@ def main() -> None:
             "action_dim": ACTION,
             "threads": 1,
         },
-        "machine": {
-            "python": platform.python_version(),
-            "torch": torch.__version__,
-            "processor": platform.processor() or platform.machine(),
-        },
         "sample": rows,
         "train_step_ms_batch256_adamw": train,
         "quick": args.quick,
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out}")
+    write_result("head_latency", result, out=args.out)
 
 
 if __name__ == "__main__":

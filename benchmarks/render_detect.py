@@ -12,12 +12,11 @@ board found), and the detected-vs-analytic corner error (median, p95, max px).
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
+from _common import RESULTS, write_result
 
 from diffhead.sim import BOARD_PRESETS, SAMPLING_SETS, Camera
 from diffhead.sim.detect import TagDetector
@@ -66,9 +65,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--out", type=Path, default=Path(__file__).parent / "results" / "render_detect.json"
-    )
+    parser.add_argument("--out", type=Path, default=RESULTS / "render_detect.json")
     args = parser.parse_args()
     rows = []
     for camera in CAMERAS.values():
@@ -84,21 +81,16 @@ def main() -> None:
                         ),
                         flush=True,
                     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-        json.dumps(
-            {
-                "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-                "renderer": "PyBullet ER_TINY_RENDERER (DIRECT), shadow off, no segmentation mask",
-                "detector": "OpenCV aruco ArucoDetector, DICT_APRILTAG_36h11, CORNER_REFINE_SUBPIX",
-                "timing": "median ms per frame, one process, warm scene",
-                "rows": rows,
-            },
-            indent=2,
-        )
-        + "\n"
+    write_result(
+        "render_detect",
+        {
+            "renderer": "PyBullet ER_TINY_RENDERER (DIRECT), shadow off, no segmentation mask",
+            "detector": "OpenCV aruco ArucoDetector, DICT_APRILTAG_36h11, CORNER_REFINE_SUBPIX",
+            "timing": "median ms per frame, one process, warm scene",
+            "rows": rows,
+        },
+        out=args.out,
     )
-    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

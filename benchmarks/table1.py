@@ -13,7 +13,7 @@ from _common import markdown_table, write_result
 
 from diffhead.adapters import ServoPolicy
 from diffhead.bench import evaluate
-from diffhead.demo import PAPER_TABLE_I
+from diffhead.bench.paper import TABLE_I
 
 NAMES = (
     "diffusionvs",
@@ -38,7 +38,7 @@ def main() -> None:
     for name in args.names:
         report = evaluate(ServoPolicy.load(name), "A", trials=args.trials, seed=0)
         s = results[name] = report.summary()
-        p = PAPER_TABLE_I.get(name.replace("-ddpm", ""), {})
+        p = TABLE_I.get(name.replace("-ddpm", ""), {})  # the paper's diffusion head is a DDPM
         rows.append(
             [
                 name,

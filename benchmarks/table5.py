@@ -1,4 +1,5 @@
-"""Table V: online vs static training at an equal frame budget (DiffusionVS, flow).
+"""Table V: online vs static training at an equal frame budget (DiffusionVS, flow); the paper's
+Table VI by caption order (`diffhead.bench.paper.TABLE_VI`).
 
 The online arm collects `--frames` frames while the student acts (paper Algorithm 1); each
 static arm collects the same number of frames once with the expert driving, then trains for
@@ -18,15 +19,9 @@ import torch
 from _common import markdown_table, write_result
 
 from diffhead.bench import evaluate
+from diffhead.bench.paper import TABLE_VI
 from diffhead.train import TrainConfig, train
 from diffhead.train.presets import preset
-
-PAPER = {
-    "online": (77, 0.37, 0.54),
-    "static-500": (30, 2.29, 1.70),
-    "static-1000": (53, 3.01, 0.89),
-    "static-2000": (4, 4.62, 0.39),
-}
 
 
 def main() -> None:
@@ -81,7 +76,9 @@ def main() -> None:
             "set": "A",
             "seed": 0,
             "frames": args.frames,
-            "paper (SR %, TE cm, RE deg; 2.4M frames, 5cm/3deg)": PAPER,
+            "paper (SR %, TE cm, RE deg; 2.4M frames, 5cm/3deg)": {
+                arm: [row["sr"], row["te_cm"], row["re_deg"]] for arm, row in TABLE_VI.items()
+            },
             "results": results,
             "markdown": table,
         },

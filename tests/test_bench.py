@@ -1,12 +1,18 @@
+import importlib.util
 import json
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from diffhead.bench import Episodes, Report, episodes, evaluate
+from diffhead.bench import Episodes, Report, episodes, evaluate, paper
 from diffhead.bench.evaluate import _converge_steps, _smoothness
 from diffhead.control import Expert, make_controller
 from diffhead.sim import BOARD_PRESETS, ServoEnv
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_TEX = ROOT.parent / "shared/paper/diffusionvs.tex"
 
 
 def test_episodes_are_frozen_and_round_trip_exactly(tmp_path):
@@ -140,3 +146,57 @@ def test_evaluate_rendered_uses_detections():
     assert r.config["observation"]["name"] == "rendered:apriltag"
     assert r.te != ana.te  # detected corners differ from the exact projection ...
     np.testing.assert_allclose(r.te, ana.te, atol=0.02)  # ... by sub-pixel amounts
+
+
+def _latex_rows(tex: str, label: str) -> list[list[float]]:
+    """The numeric cells of each row of the table labelled `label` (bold marks dropped)."""
+    body = tex[tex.index(f"\\label{{{label}}}") :]
+    body = body[: body.index("\\end{tabular")]
+    rows = []
+    for line in body.splitlines():
+        cells = [re.sub(r"\\textbf\{([^}]*)\}", r"\1", c).strip(" \\\t") for c in line.split("&")]
+        numbers = [float(c) for c in cells if re.fullmatch(r"[0-9.]+", c)]
+        if len(cells) > 1 and numbers:
+            rows.append(numbers)
+    return rows
+
+
+@pytest.mark.skipif(not PAPER_TEX.is_file(), reason=f"{PAPER_TEX} absent")
+def test_paper_numbers_are_the_papers_tables():
+    tex = PAPER_TEX.read_text()
+
+    def triples(table: dict, names: list[str]) -> list[list[float]]:
+        return [[table[n]["sr"], table[n]["te_cm"], table[n]["re_deg"]] for n in names]
+
+    assert _latex_rows(tex, "tab:diffusion_vs_regression_styled") == triples(
+        paper.TABLE_I, ["regression", "regression-pose", "diffusionvs", "diffusionvs-pose"]
+    )
+    table3 = {f"{m}/{s}": paper.TABLE_III[m][s] for m in paper.TABLE_III for s in "ABC"}
+    assert _latex_rows(tex, "tab:performance_comparison") == triples(
+        table3, [f"{m}/{s}" for s in "ABC" for m in ("graphvs", "graphdiffvs")]
+    )
+    assert _latex_rows(tex, "tab:computational_time") == [list(paper.TABLE_IV_MS.values())]
+    assert _latex_rows(tex, "tab:online_vs_static_simple") == triples(
+        paper.TABLE_VI, ["online", "static-500", "static-1000", "static-2000"]
+    )
+
+
+def _benchmarks_common():
+    spec = importlib.util.spec_from_file_location("_common", ROOT / "benchmarks/_common.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_benchmark_writer_records_the_machine_and_merges_under_a_key(tmp_path):
+    write_result = _benchmarks_common().write_result
+    out = tmp_path / "sub" / "oracle.json"
+    write_result("oracle", {"cos": 0.9, "rows": [1, 2]}, out=out)
+    first = json.loads(out.read_text())
+    assert first["benchmark"] == "oracle" and (first["cos"], first["rows"]) == (0.9, [1, 2])
+    assert {"python", "torch", "numpy", "cpu", "threads"} <= set(first["machine"])
+    write_result("sr", {"sets": {"A": 0.7}}, out=out, key="sr_our_world")
+    merged = json.loads(out.read_text())
+    assert {k: merged[k] for k in first} == first  # the first script's keys are kept
+    assert merged["sr_our_world"]["benchmark"] == "sr"
+    assert merged["sr_our_world"]["sets"] == {"A": 0.7}

@@ -1,4 +1,5 @@
-"""The paper's Table III: GraphVS vs GraphDiffVS on Sets A, B, C, beside the paper's numbers.
+"""The paper's Table III: GraphVS vs GraphDiffVS on Sets A, B, C, beside the paper's numbers
+(`diffhead.bench.paper.TABLE_III`).
 
 `compare(policies, sets, trials, seed)` evaluates every policy on every set (frozen episodes of
 `seed`, 0 for the tables) and returns a JSON-ready dict; `format_table(result)` prints it.
@@ -9,20 +10,9 @@ the successful episodes (None when there is none).
 from __future__ import annotations
 
 from diffhead.bench.evaluate import Policy, evaluate
+from diffhead.bench.paper import TABLE_III
 
-PAPER_TABLE3: dict[str, dict[str, dict[str, float]]] = {
-    "graphvs": {
-        "A": {"sr": 98, "te_cm": 0.22, "re_deg": 0.21},
-        "B": {"sr": 65, "te_cm": 0.44, "re_deg": 0.26},
-        "C": {"sr": 21, "te_cm": 0.64, "re_deg": 0.33},
-    },
-    "graphdiffvs": {
-        "A": {"sr": 100, "te_cm": 0.19, "re_deg": 0.14},
-        "B": {"sr": 96, "te_cm": 0.27, "re_deg": 0.18},
-        "C": {"sr": 52, "te_cm": 0.63, "re_deg": 0.35},
-    },
-}
-"""DiffusionVS paper, Table III: SR (%), TE (cm), RE (deg), 100 trials per set."""
+PAPER_TABLE3 = TABLE_III  # the name `tests/test_graph_train.py` imports
 
 
 def compare(
@@ -50,7 +40,7 @@ def compare(
                     "sr_paper_criterion": 100 * r.sr_paper,
                     "feature_losses": r.feature_losses,
                     "smoothness": r.smoothness_mean,
-                    "paper": PAPER_TABLE3.get(name, {}).get(s),
+                    "paper": TABLE_III.get(name, {}).get(s),
                 }
             )
     return {"trials": trials, "seed": seed, "criterion": "TE < 1 cm and RE < 1 deg", "rows": rows}
