@@ -161,3 +161,43 @@ def test_decode_tensor_is_decode_without_the_checks_and_bounds_are_built_once():
     assert torch.equal(codec.decode_tensor(a), codec.decode(a))
     assert codec._bounds(a) is codec._bounds(a.clone())  # cached per dtype and device
     assert codec._bounds(a.double())[0].dtype == torch.float64
+
+
+def test_the_codec_refuses_half_precision_instead_of_decoding_nan():
+    codec = VelocityCodec()
+    for dtype in (torch.float16, torch.bfloat16):
+        with pytest.raises(TypeError, match="action must be float32 or float64, got"):
+            codec.decode(torch.zeros(8, dtype=dtype))
+        with pytest.raises(TypeError, match="twist must be float32 or float64, got"):
+            codec.encode(torch.ones(6, dtype=dtype))
+    with pytest.raises(TypeError, match="action must be float32 or float64"):
+        codec.decode(np.zeros(8, np.float16))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_a_speed_whose_square_overflows_encodes_to_m_max_not_a_stop(dtype):
+    codec = VelocityCodec()
+    big = 2e19 if dtype == torch.float32 else 2e160
+    twist = torch.tensor([big, 0.0, 0.0, 0.0, -big, big], dtype=dtype)
+    action = codec.encode(twist)
+    expected = [1.0, 0.0, 0.0, 0.0, -(0.5**0.5), 0.5**0.5, 1.0, 1.0]
+    torch.testing.assert_close(action, torch.tensor(expected, dtype=dtype))
+    out = codec.decode(action)
+    torch.testing.assert_close(
+        out.unflatten(-1, (2, 3)).norm(dim=-1), torch.full((2,), 5.0, dtype=dtype)
+    )
+    # a decoded direction part that large is renormalized too, not a stop
+    huge = torch.tensor([big, 0.0, 0.0, 0.0, big, 0.0, 1.0, 1.0], dtype=dtype)
+    torch.testing.assert_close(
+        codec.decode(huge), torch.tensor([5.0, 0, 0, 0, 5.0, 0], dtype=dtype)
+    )
+
+
+def test_an_m_max_beyond_float32_is_refused_at_construction():
+    with pytest.raises(ValueError, match="m_max must be at most 3.403e\\+38"):
+        VelocityCodec(m_max=1e39)
+    with pytest.raises(ValueError, match="m_max must be at most"):
+        VelocityCodec(m_max=(5.0, 1e39))
+    codec = VelocityCodec(m_max=3e38)  # the largest float32s still work
+    action = codec.encode(torch.tensor([1e38, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    assert torch.isfinite(action).all() and -1 < action[6] < 1

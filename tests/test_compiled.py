@@ -5,26 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
-from diffhead.adapters import DiffusionDecoder, RegressionDecoder, ServoPolicy
-from diffhead.backbones import CornerEncoder
-from diffhead.heads import DiffusionHead, RegressionHead
-from diffhead.sim import ServoEnv
-
-
-def _policy(objective: str = "flow", seed: int = 0, **head) -> ServoPolicy:
-    torch.manual_seed(seed)
-    enc = CornerEncoder()
-    if objective == "regression":
-        dec = RegressionDecoder(RegressionHead(enc.feature_dim, horizon=4, width=32, depth=1))
-    else:
-        dec = DiffusionDecoder(
-            DiffusionHead(
-                enc.feature_dim, horizon=4, objective=objective, width=32, depth=1, **head
-            )
-        )
-    return ServoPolicy(enc, dec, n_act=2, seed=seed)
+from diffhead.adapters import ServoPolicy
 
 
 @pytest.mark.parametrize(
@@ -37,24 +19,28 @@ def _policy(objective: str = "flow", seed: int = 0, **head) -> ServoPolicy:
         ("flow", {"temperature": 0.5}),
     ],
 )
-def test_compiled_policy_gives_the_eager_twists_for_the_same_seed(objective, head, rollout):
-    eager = rollout(_policy(objective, **head), 3)
-    compiled = rollout(_policy(objective, **head).compile(3), 3)
+def test_compiled_policy_gives_the_eager_twists_for_the_same_seed(
+    objective, head, rollout, tiny_policy
+):
+    eager = rollout(tiny_policy(objective, n_act=2, **head), 3)
+    compiled = rollout(tiny_policy(objective, n_act=2, **head).compile(3), 3)
     np.testing.assert_allclose(compiled, eager, rtol=1e-6, atol=1e-7)
 
 
-def test_a_subset_replan_pads_to_the_compiled_batch_and_matches_eager(rollout):
-    eager = rollout(_policy(), 3, reset_at=3)  # env 0 replans alone at step 3
-    compiled = rollout(_policy().compile(3), 3, reset_at=3)
+def test_a_subset_replan_pads_to_the_compiled_batch_and_matches_eager(rollout, tiny_policy):
+    eager = rollout(tiny_policy(n_act=2), 3, reset_at=3)  # env 0 replans alone at step 3
+    compiled = rollout(tiny_policy(n_act=2).compile(3), 3, reset_at=3)
     np.testing.assert_allclose(compiled, eager, rtol=1e-6, atol=1e-7)
 
 
-def test_a_compiled_policy_refuses_another_batch_size_dtype_or_sampling_plan():
-    policy = _policy().compile(2)
-    obs = ServoEnv(3, "A", seed=0).reset()
+def test_a_compiled_policy_refuses_another_batch_size_dtype_or_sampling_plan(
+    servo_obs, tiny_policy
+):
+    policy = tiny_policy(n_act=2).compile(2)
+    obs = servo_obs(3)
     with pytest.raises(ValueError, match="compiled for batch_size=2, got 3 envs"):
         policy.act(obs)
-    obs2 = ServoEnv(2, "A", seed=0).reset()
+    obs2 = servo_obs(2)
     policy.decoder.sampling = {"steps": 2}
     with pytest.raises(ValueError, match="decoder.sampling changed since compile"):
         policy.act(obs2)
@@ -69,17 +55,17 @@ def test_a_compiled_policy_refuses_another_batch_size_dtype_or_sampling_plan():
     assert policy.act(obs).shape == (3, 6)
 
 
-def test_compile_refuses_a_sampler_with_per_step_noise_and_bad_arguments():
+def test_compile_refuses_a_sampler_with_per_step_noise_and_bad_arguments(tiny_policy):
     with pytest.raises(ValueError, match="draws noise at every step"):
-        _policy("ddpm", sampler="ddpm").compile(1)
+        tiny_policy("ddpm", n_act=2, sampler="ddpm").compile(1)
     with pytest.raises(ValueError, match="unknown compile backend .tvm.; valid: jit, aoti"):
-        _policy().compile(1, backend="tvm")
+        tiny_policy(n_act=2).compile(1, backend="tvm")
     with pytest.raises(ValueError, match="batch_size must be an int >= 1"):
-        _policy().compile(0)
+        tiny_policy(n_act=2).compile(0)
 
 
-def test_compiling_keeps_the_state_dict_and_checkpoint_unchanged(tmp_path):
-    policy = _policy()
+def test_compiling_keeps_the_state_dict_and_checkpoint_unchanged(tmp_path, tiny_policy):
+    policy = tiny_policy(n_act=2)
     keys = set(policy.state_dict())
     policy.compile(1)
     assert set(policy.state_dict()) == keys
@@ -87,9 +73,11 @@ def test_compiling_keeps_the_state_dict_and_checkpoint_unchanged(tmp_path):
     assert set(ServoPolicy.load(tmp_path / "p").state_dict()) == keys
 
 
-def test_aoti_without_a_cxx_compiler_warns_and_says_it_compiled_with_jit(monkeypatch):
+def test_aoti_without_a_cxx_compiler_warns_and_says_it_compiled_with_jit(
+    monkeypatch, servo_obs, tiny_policy
+):
     monkeypatch.setenv("CXX", "no-such-cxx-compiler")
     with pytest.warns(UserWarning, match=r"no C\+\+ compiler .* with the jit backend instead"):
-        policy = _policy().compile(1, backend="aoti")
+        policy = tiny_policy(n_act=2).compile(1, backend="aoti")
     assert policy.compiled.backend == "jit"
-    assert policy.act(ServoEnv(1, "A", seed=0).reset()).shape == (1, 6)
+    assert policy.act(servo_obs(1)).shape == (1, 6)

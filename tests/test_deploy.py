@@ -9,24 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from diffhead.adapters import DiffusionDecoder, RegressionDecoder, ServoPolicy
+from diffhead.adapters import ServoPolicy
 from diffhead.adapters.deploy import OnnxPolicy, export_onnx
-from diffhead.backbones import CornerEncoder
-from diffhead.heads import DiffusionHead, RegressionHead
-from diffhead.sim import ServoEnv
 
 pytest.importorskip("onnxruntime")
-
-
-def _policy(objective: str = "flow", with_pose: bool = False, seed: int = 0) -> ServoPolicy:
-    torch.manual_seed(seed)
-    enc = CornerEncoder(with_pose=with_pose)
-    if objective == "regression":
-        dec = RegressionDecoder(RegressionHead(enc.feature_dim, horizon=4, width=32, depth=1))
-    else:
-        head = DiffusionHead(enc.feature_dim, horizon=4, objective=objective, width=32, depth=1)
-        dec = DiffusionDecoder(head)
-    return ServoPolicy(enc, dec, n_act=2, seed=seed)
 
 
 @pytest.mark.parametrize(
@@ -34,9 +20,9 @@ def _policy(objective: str = "flow", with_pose: bool = False, seed: int = 0) -> 
     [("flow", False), ("ddpm", False), ("shortcut", False), ("regression", True)],
 )
 def test_onnx_policy_gives_the_torch_twists_for_the_same_noise(
-    tmp_path, objective, with_pose, rollout
+    tmp_path, objective, with_pose, rollout, tiny_policy
 ):
-    policy = _policy(objective, with_pose)
+    policy = tiny_policy(objective, n_act=2, with_pose=with_pose)
     path = policy.export_onnx(tmp_path / "p.onnx")
     onnx_policy = OnnxPolicy(path, expect=policy)
     np.testing.assert_allclose(
@@ -44,10 +30,10 @@ def test_onnx_policy_gives_the_torch_twists_for_the_same_noise(
     )
 
 
-def test_a_file_from_another_policy_or_sampling_plan_is_refused(tmp_path):
-    policy = _policy()
+def test_a_file_from_another_policy_or_sampling_plan_is_refused(tmp_path, tiny_policy):
+    policy = tiny_policy(n_act=2)
     path = export_onnx(policy, tmp_path / "p.onnx")
-    retrained = _policy()
+    retrained = tiny_policy(n_act=2)
     with torch.no_grad():
         retrained.decoder.head.denoiser.body.out.bias.add_(1e-3)
     with pytest.raises(
@@ -55,16 +41,16 @@ def test_a_file_from_another_policy_or_sampling_plan_is_refused(tmp_path):
     ):
         OnnxPolicy(path, expect=retrained)
     with pytest.raises(ValueError, match="mismatch in: policy, weights_sha256"):
-        OnnxPolicy(path, expect=_policy(seed=1))
-    other = _policy()
+        OnnxPolicy(path, expect=tiny_policy(n_act=2, seed=1))
+    other = tiny_policy(n_act=2)
     other.decoder.sampling = {"steps": 2}
     with pytest.raises(ValueError, match=r"mismatch in: plan\)"):
         OnnxPolicy(path, expect=other)
 
 
-def test_a_file_without_the_export_metadata_is_refused(tmp_path):
+def test_a_file_without_the_export_metadata_is_refused(tmp_path, tiny_policy):
     onnx = pytest.importorskip("onnx")
-    path = export_onnx(_policy(), tmp_path / "p.onnx")
+    path = export_onnx(tiny_policy(n_act=2), tmp_path / "p.onnx")
     model = onnx.load(str(path))
     for entry in model.metadata_props:
         if entry.key == "diffhead.format":
@@ -78,8 +64,8 @@ def test_a_file_without_the_export_metadata_is_refused(tmp_path):
         OnnxPolicy(path)
 
 
-def test_export_refuses_a_recurrent_encoder_and_per_step_noise(tmp_path):
-    policy = _policy("ddpm")
+def test_export_refuses_a_recurrent_encoder_and_per_step_noise(tmp_path, tiny_policy):
+    policy = tiny_policy("ddpm", n_act=2)
     policy.decoder.sampling = {"sampler": "ddpm"}
     with pytest.raises(ValueError, match="draws noise at every step"):
         policy.export_onnx(tmp_path / "p.onnx")
@@ -88,17 +74,17 @@ def test_export_refuses_a_recurrent_encoder_and_per_step_noise(tmp_path):
         graph.export_onnx(tmp_path / "g.onnx")
 
 
-def test_a_missing_onnxruntime_names_the_deploy_extra(tmp_path, monkeypatch):
-    path = export_onnx(_policy(), tmp_path / "p.onnx")
+def test_a_missing_onnxruntime_names_the_deploy_extra(tmp_path, monkeypatch, tiny_policy):
+    path = export_onnx(tiny_policy(n_act=2), tmp_path / "p.onnx")
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # what an absent package raises
     with pytest.raises(ImportError, match=r"pip install 'diffhead\[deploy\]'"):
         OnnxPolicy(path)
 
 
-def test_onnx_policy_checks_its_observations(tmp_path):
-    onnx_policy = OnnxPolicy(export_onnx(_policy(), tmp_path / "p.onnx"))
+def test_onnx_policy_checks_its_observations(tmp_path, servo_obs, tiny_policy):
+    onnx_policy = OnnxPolicy(export_onnx(tiny_policy(n_act=2), tmp_path / "p.onnx"))
     with pytest.raises(TypeError, match="needs a ServoObs"):
         onnx_policy.act(np.zeros((1, 4, 2)))
-    obs = ServoEnv(2, "A", seed=0, n_obs=2).reset()
+    obs = servo_obs(2, n_obs=2)
     with pytest.raises(ValueError, match="n_obs=1 frames of 4 points, got 2 of 4"):
         onnx_policy.act(obs)

@@ -22,8 +22,6 @@ from diffhead.backbones.graph_layers import (
 from diffhead.backbones.graphvs import CNS_NAME_MAP, cluster_points
 
 ROOT = Path(__file__).resolve().parents[1]
-CNS_WEIGHTS = ROOT.parent / "shared/cns/cns_state_dict.pth"
-needs_weights = pytest.mark.skipif(not CNS_WEIGHTS.exists(), reason=f"{CNS_WEIGHTS} absent")
 
 
 def _obs(b: int, n: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -209,8 +207,7 @@ def test_graphvs_runs_without_torch_geometric():
 # ---------------------------------------------------------------- official CNS weights
 
 
-@needs_weights
-def test_cns_weights_load_strictly_and_agree_with_the_pbvs_teacher():
+def test_cns_weights_load_strictly_and_agree_with_the_pbvs_teacher(cns_weights):
     """Threshold 0.75. Here: 64 CNS-like scenes of 4-16 points (every point its own cluster,
     so the graph is exactly CNS's), cold start; these states give 0.835 (per-state std 0.17,
     so a standard error of 0.02), and 1000 CNS-like states give 0.858
@@ -221,7 +218,7 @@ def test_cns_weights_load_strictly_and_agree_with_the_pbvs_teacher():
     oracle = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(oracle)
     torch.set_num_threads(1)
-    net = GraphVS.from_cns_state_dict(CNS_WEIGHTS).eval()
+    net = GraphVS.from_cns_state_dict(cns_weights).eval()
     assert set(CNS_NAME_MAP.values()) == {k.rpartition(".")[0] for k in net.state_dict()}
     rng = np.random.default_rng(123)
     cos = []
@@ -236,9 +233,8 @@ def test_cns_weights_load_strictly_and_agree_with_the_pbvs_teacher():
     assert float(np.mean(cos)) > 0.75
 
 
-@needs_weights
-def test_cns_load_names_what_does_not_fit(tmp_path):
-    sd = torch.load(CNS_WEIGHTS, weights_only=True, map_location="cpu")
+def test_cns_load_names_what_does_not_fit(tmp_path, cns_weights):
+    sd = torch.load(cns_weights, weights_only=True, map_location="cpu")
     sd["backbone.extra.weight"] = torch.zeros(1)
     del sd["decoder.vel_si_vec.fcs.1.bias"]
     bad = tmp_path / "bad.pth"

@@ -9,13 +9,7 @@ pytest.importorskip("pybullet")
 pytest.importorskip("cv2")
 
 from diffhead.bench import episodes  # noqa: E402
-from diffhead.sim import Camera, ImageObserver, PyBulletScene, TagBoard  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def scene():
-    with PyBulletScene(TagBoard(), Camera()) as s:
-        yield s
+from diffhead.sim import Camera, ImageObserver, TagBoard  # noqa: E402
 
 
 def test_observations_match_the_analytic_projection(scene):

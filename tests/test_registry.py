@@ -14,26 +14,15 @@ from diffhead.adapters import DECODERS, ENCODERS, ServoPolicy
 from diffhead.backbones.corners import CornerEncoder
 from diffhead.cli import build_parser
 from diffhead.registry import Decoder, Encoder, register_encoder
-from diffhead.sim import ServoEnv
 from diffhead.train import SequenceConfig, TrainConfig, build_policy
 
 PAIRS = [(e, d) for e in ENCODERS.names() for d in DECODERS.names()]
 
 
-def _rollout(policy: ServoPolicy, steps: int = 3) -> np.ndarray:
-    """Twists (steps, B, 6) of `policy` from fixed Set-A starts (seed 7), driving the env."""
-    env = ServoEnv(3, "A", seed=7)
-    obs, out = env.reset(), []
-    policy.reset()
-    for _ in range(steps):
-        twist = policy.act(obs)
-        out.append(twist)
-        obs = env.step(twist)[0]
-    return np.stack(out)
-
-
 @pytest.mark.parametrize(("encoder", "decoder"), PAIRS)
-def test_every_registered_pair_builds_acts_and_round_trips_bit_exactly(encoder, decoder, tmp_path):
+def test_every_registered_pair_builds_acts_and_round_trips_bit_exactly(
+    encoder, decoder, tmp_path, rollout
+):
     torch.manual_seed(0)
     enc = ENCODERS[encoder]()
     dec = DECODERS[decoder].for_features(enc.feature_dim)
@@ -41,9 +30,10 @@ def test_every_registered_pair_builds_acts_and_round_trips_bit_exactly(encoder, 
     policy = ServoPolicy(enc, dec, seed=3).eval()
     assert policy.config()["encoder"]["type"] == encoder
     assert policy.config()["decoder"]["type"] == decoder
-    twists = _rollout(policy)
+    twists = rollout(policy, 3, steps=3, seed=7)
     assert twists.shape == (3, 3, 6) and np.isfinite(twists).all()
-    np.testing.assert_array_equal(_rollout(policy), twists)  # reset() replays the same draws
+    # rollout() starts with policy.reset(), which replays the same draws
+    np.testing.assert_array_equal(rollout(policy, 3, steps=3, seed=7), twists)
 
     policy.save(tmp_path / "policy")
     loaded = ServoPolicy.load(tmp_path / "policy")
@@ -52,7 +42,7 @@ def test_every_registered_pair_builds_acts_and_round_trips_bit_exactly(encoder, 
     assert state.keys() == loaded_state.keys()
     for key, value in state.items():
         assert torch.equal(value, loaded_state[key]), key
-    np.testing.assert_array_equal(_rollout(loaded), twists)
+    np.testing.assert_array_equal(rollout(loaded, 3, steps=3, seed=7), twists)
 
 
 def test_an_unknown_type_names_the_registered_ones():

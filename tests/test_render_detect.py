@@ -43,12 +43,6 @@ def _errors(scene: PyBulletScene, detector: TagDetector, poses: np.ndarray):
     return np.stack(errors), np.array(found)
 
 
-@pytest.fixture(scope="module")
-def scene():
-    with PyBulletScene(TagBoard(), Camera()) as s:
-        yield s
-
-
 def test_top_down_corner_order_matches_board_order(scene):
     T = _top_down(0.03, -0.02, 0.55)
     uv, found = TagDetector(scene.board, refine="subpix").detect(scene.render(T))

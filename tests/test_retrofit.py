@@ -10,7 +10,6 @@ import torch
 from torch import nn
 
 from diffhead.adapters import DiffusionDecoder, obs_to_tensors, retrofit
-from diffhead.sim import ServoEnv
 
 FEATURE = 24
 
@@ -130,12 +129,12 @@ def test_retrofit_errors_name_the_attribute_and_the_objectives():
     importlib.util.find_spec("torch_geometric") is None,
     reason="GraphVS needs the graph extra (torch_geometric)",
 )
-def test_retrofit_turns_graphvs_into_graphdiffvs():
+def test_retrofit_turns_graphvs_into_graphdiffvs(servo_obs):
     from diffhead.backbones import GraphVS
 
     torch.manual_seed(0)
     net = GraphVS(hidden=32)
-    obs = obs_to_tensors(ServoEnv(16, "A", seed=0).reset())
+    obs = obs_to_tensors(servo_obs(16))
     twist, _ = net(obs)
     encoder = net.encoder
     before = _snapshot(encoder)

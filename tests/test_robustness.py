@@ -1,24 +1,24 @@
-"""Nothing silently wrong: bad configs, observations, run folders and CLI input are refused with
-an error that names what was expected (issue 12, items 1, 4, 5, 9, 10, 11 and 13)."""
+"""Nothing silently wrong: bad configs, diverged training, run folders, head inputs and CLI input
+are refused with an error that names what was expected (issue 12, items 1, 4, 5, 9, 10, 11 and
+13). The items' ServoObs, ServoPolicy, codec and camera tests are in test_obs.py,
+test_policy.py, test_codec.py and test_camera.py."""
 
 from __future__ import annotations
 
 import json
 import math
 
-import numpy as np
 import pytest
 import torch
 
 from diffhead.adapters import ServoPolicy
 from diffhead.cli import main
-from diffhead.obs import ServoObs
-from diffhead.sim import Camera, ServoEnv
+from diffhead.sim import ServoEnv
 from diffhead.train import Collector, Learner, Run, TrainConfig
 from diffhead.train.runlog import RunFolder, RunFolderLocked
 from diffhead.train.sequence import SequenceConfig
 
-# ---------------------------------------------------------------- configs and the camera
+# ---------------------------------------------------------------- configs
 
 
 @pytest.mark.parametrize(
@@ -60,21 +60,6 @@ def test_sequence_config_refuses_non_finite_negative_and_fractional_values(chang
         SequenceConfig(**changes)
 
 
-@pytest.mark.parametrize(
-    ("changes", "match"),
-    [
-        ({"fx": math.inf}, "fx must be a finite number"),
-        ({"cx": math.nan}, "cx must be a finite number"),
-        ({"width": 640.7}, "width must be an int, got 640.7"),
-        ({"height": 480.0}, "height must be an int"),
-        ({"fy": 0.0}, "focal lengths must be positive"),
-    ],
-)
-def test_camera_refuses_inf_nan_and_fractional_values(changes, match):
-    with pytest.raises(ValueError, match=match):
-        Camera(**changes)
-
-
 # ---------------------------------------------------------------- divergence
 
 
@@ -104,46 +89,6 @@ def test_a_collector_given_diverged_weights_says_so():
     weights[name].view(-1)[0] = math.nan
     with pytest.raises(FloatingPointError, match=f"training diverged: .*{name}"):
         collector.load_weights(weights)
-
-
-# ---------------------------------------------------------------- observations
-
-
-def _obs(**changes) -> dict:
-    fields = {
-        "current": np.zeros((2, 1, 4, 2)),
-        "desired": np.zeros((2, 4, 2)),
-        "valid": np.ones((2, 4), bool),
-    }
-    return {**fields, **changes}
-
-
-@pytest.mark.parametrize(
-    ("changes", "match"),
-    [
-        ({"valid": None}, "ServoObs.valid must be a .* bool array"),
-        ({"valid": np.ones((2, 4))}, "ServoObs.valid must be a bool array, got dtype float64"),
-        ({"current": np.full((2, 1, 4, 2), "a")}, "ServoObs.current must hold real numbers"),
-        ({"desired": np.full((2, 4, 2), 1e20)}, "ServoObs.desired holds .* beyond 1e"),
-        ({"current": np.full((2, 1, 4, 2), -(2**63))}, "ServoObs.current holds .* beyond 1e"),
-    ],
-)
-def test_servo_obs_validate_refuses_a_missing_or_cast_mask_and_non_numbers(changes, match):
-    with pytest.raises(ValueError, match=match):
-        ServoObs(**_obs(**changes)).validate()
-
-
-def test_servo_obs_takes_torch_tensors_and_lists_as_arrays_and_refuses_ragged_input():
-    ref = ServoObs(**_obs(current=np.linspace(-0.1, 0.1, 16).reshape(2, 1, 4, 2)))
-    policy = ServoPolicy.load("diffusionvs")
-    expected = policy.act(ref)
-    for current in (torch.from_numpy(ref.current), ref.current.tolist()):
-        obs = ServoObs(**_obs(current=current))
-        assert isinstance(obs.current, np.ndarray) and obs.validate().batch_size == 2
-        policy.reset()
-        np.testing.assert_array_equal(policy.act(obs), expected)
-    with pytest.raises(TypeError, match="ServoObs.current must be an array"):
-        ServoObs(**_obs(current=[[[[0.0, 0.0]]], [[[0.0]]]]))
 
 
 # ---------------------------------------------------------------- run folders
@@ -406,102 +351,7 @@ def test_cli_calibrate_detector_honours_threads(monkeypatch, capsys, tmp_path):
     assert "diffhead: error: stopped here" in capsys.readouterr().err
 
 
-# ---------------------------------------------------------------- shipped names, batch sizes
-
-
-def test_a_bare_shipped_name_loads_the_shipped_checkpoint_not_a_stray_file(tmp_path, monkeypatch):
-    """A `./regression.*` pair in the current folder must not shadow the shipped regression
-    policy; naming it as a path ("./regression", a Path, "regression.json") loads the file."""
-    monkeypatch.chdir(tmp_path)
-    ServoPolicy.load("diffusionvs").save(tmp_path / "regression")
-    shipped = ServoPolicy.load("regression")
-    assert type(shipped.decoder).__name__ == "RegressionDecoder"
-    for path in ("./regression", tmp_path / "regression", "regression.json"):
-        stray = ServoPolicy.load(path)
-        assert type(stray.decoder).__name__ == "DiffusionDecoder", path
-
-
-def _onnx_policy(tmp_path):
-    pytest.importorskip("onnxruntime")
-    from diffhead.adapters import DiffusionDecoder
-    from diffhead.adapters.deploy import OnnxPolicy
-    from diffhead.backbones import CornerEncoder
-    from diffhead.heads import DiffusionHead
-
-    encoder = CornerEncoder(n_obs=1)
-    head = DiffusionHead(encoder.feature_dim, 8, 2, width=16, depth=1, steps=2)
-    policy = ServoPolicy(encoder, DiffusionDecoder(head))
-    return OnnxPolicy(policy.export_onnx(tmp_path / "p.onnx"), expect=policy)
-
-
-@pytest.mark.parametrize("kind", ["torch", "onnx"])
-def test_a_batch_size_change_between_act_calls_needs_a_reset(tmp_path, kind):
-    """Another batch size mid-episode would silently drop every queued plan (and a recurrent
-    encoder's state): act() refuses it; reset() with no mask frees the batch size."""
-    policy = ServoPolicy.load("diffusionvs") if kind == "torch" else _onnx_policy(tmp_path)
-    current = np.linspace(-0.1, 0.1, 24).reshape(3, 1, 4, 2)
-    three = ServoObs(current=current, desired=np.zeros((3, 4, 2)), valid=np.ones((3, 4), bool))
-    two = ServoObs(**_obs(current=current[:2]))
-    policy.reset()
-    policy.act(two)
-    with pytest.raises(ValueError, match="call reset\\(\\) first"):
-        policy.act(three)
-    with pytest.raises(ValueError, match="mask must be a \\(2,\\) bool array"):
-        policy.reset(np.ones(3, bool))  # a masked reset keeps the running batch
-    policy.reset(np.ones(2, bool))
-    with pytest.raises(ValueError, match="batch of 3 envs, but the running episodes are 2"):
-        policy.act(three)
-    policy.reset()
-    assert policy.act(three).shape == (3, 6)
-
-
-# ---------------------------------------------------------------- codec and heads (item 12)
-
-
-def test_the_codec_refuses_half_precision_instead_of_decoding_nan():
-    from diffhead.codec import VelocityCodec
-
-    codec = VelocityCodec()
-    for dtype in (torch.float16, torch.bfloat16):
-        with pytest.raises(TypeError, match="action must be float32 or float64, got"):
-            codec.decode(torch.zeros(8, dtype=dtype))
-        with pytest.raises(TypeError, match="twist must be float32 or float64, got"):
-            codec.encode(torch.ones(6, dtype=dtype))
-    with pytest.raises(TypeError, match="action must be float32 or float64"):
-        codec.decode(np.zeros(8, np.float16))
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_a_speed_whose_square_overflows_encodes_to_m_max_not_a_stop(dtype):
-    from diffhead.codec import VelocityCodec
-
-    codec = VelocityCodec()
-    big = 2e19 if dtype == torch.float32 else 2e160
-    twist = torch.tensor([big, 0.0, 0.0, 0.0, -big, big], dtype=dtype)
-    action = codec.encode(twist)
-    expected = [1.0, 0.0, 0.0, 0.0, -(0.5**0.5), 0.5**0.5, 1.0, 1.0]
-    torch.testing.assert_close(action, torch.tensor(expected, dtype=dtype))
-    out = codec.decode(action)
-    torch.testing.assert_close(
-        out.unflatten(-1, (2, 3)).norm(dim=-1), torch.full((2,), 5.0, dtype=dtype)
-    )
-    # a decoded direction part that large is renormalized too, not a stop
-    huge = torch.tensor([big, 0.0, 0.0, 0.0, big, 0.0, 1.0, 1.0], dtype=dtype)
-    torch.testing.assert_close(
-        codec.decode(huge), torch.tensor([5.0, 0, 0, 0, 5.0, 0], dtype=dtype)
-    )
-
-
-def test_an_m_max_beyond_float32_is_refused_at_construction():
-    from diffhead.codec import VelocityCodec
-
-    with pytest.raises(ValueError, match="m_max must be at most 3.403e\\+38"):
-        VelocityCodec(m_max=1e39)
-    with pytest.raises(ValueError, match="m_max must be at most"):
-        VelocityCodec(m_max=(5.0, 1e39))
-    codec = VelocityCodec(m_max=3e38)  # the largest float32s still work
-    action = codec.encode(torch.tensor([1e38, 0.0, 0.0, 0.0, 0.0, 0.0]))
-    assert torch.isfinite(action).all() and -1 < action[6] < 1
+# ---------------------------------------------------------------- heads (item 12)
 
 
 @pytest.mark.parametrize("objective", ["flow", "ddpm", "regression"])
@@ -517,21 +367,17 @@ def test_head_sample_with_a_huge_condition_stays_in_the_documented_clip(objectiv
     assert not out.isnan().any() and out.abs().max() <= 1.0
 
 
-def test_a_loss_on_an_empty_batch_is_refused_not_nan():
+def test_a_loss_on_an_empty_batch_is_refused_not_nan(blank_obs):
+    from diffhead.adapters.policy import obs_to_tensors
     from diffhead.heads import DiffusionHead, RegressionHead
 
     for head in (DiffusionHead(16, 8, 4, width=16, depth=1), RegressionHead(16, 8, 4, width=16)):
         with pytest.raises(ValueError, match="empty batch"):
             head.loss(torch.zeros(0, 16), torch.zeros(0, 4, 8))
     policy = ServoPolicy.load("regression")
-    batch = {k: torch.zeros((0, *v.shape[1:])) for k, v in obs_tensors_of_two().items()}
+    two = obs_to_tensors(blank_obs(2))
+    batch = {k: torch.zeros((0, *v.shape[1:])) for k, v in two.items()}
     batch["valid"] = batch["valid"].bool()
     batch["expert"] = torch.zeros(0, policy.horizon, 6)
     with pytest.raises(ValueError, match="empty batch"):
         policy.loss(batch)
-
-
-def obs_tensors_of_two() -> dict[str, torch.Tensor]:
-    from diffhead.adapters.policy import obs_to_tensors
-
-    return obs_to_tensors(ServoObs(**_obs()))

@@ -1,0 +1,83 @@
+"""CornerEncoder (`diffhead.backbones.corners`): the paper's eq. 5 feature, the error-state and
+pose features, and its input checks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from diffhead.adapters import obs_to_tensors
+from diffhead.backbones import CornerEncoder
+
+
+def test_corner_encoder_is_current_frames_then_desired_paper_eq5():
+    enc = CornerEncoder(n_points=4, n_obs=2, with_error=False)
+    assert enc.feature_dim == 2 * 4 * (2 + 1) == 24
+    assert CornerEncoder(with_error=False).feature_dim == 16  # the paper's 4 corners, one frame
+    cur = torch.arange(2 * 2 * 4 * 2, dtype=torch.float32).view(2, 2, 4, 2)
+    des = -1.0 - torch.arange(2 * 4 * 2, dtype=torch.float32).view(2, 4, 2)
+    feature, state = enc({"current": cur, "desired": des})
+    assert state is None and feature.shape == (2, 24)
+    for i in range(2):
+        # oldest frame first, corner by corner (x, y), then the desired corners
+        assert feature[i, :8].tolist() == cur[i, 0].flatten().tolist()
+        assert feature[i, 8:16].tolist() == cur[i, 1].flatten().tolist()
+        assert feature[i, 16:].tolist() == des[i].flatten().tolist()
+    assert enc.twist_scale({"current": cur}).tolist() == [[1.0] * 6] * 2
+    valid = torch.tensor([[True] * 4, [True, False, True, True]])
+    assert enc.can_act(valid).tolist() == [True, False]
+    # the default appends features of the error state e = x_c - x_d (newest frame, eq. 4)
+    with_error = CornerEncoder(n_points=4, n_obs=2)
+    assert with_error.feature_dim > 24
+    full, _ = with_error({"current": cur, "desired": des})
+    assert full.shape == (2, with_error.feature_dim)
+    assert full[:, :24].tolist() == feature.tolist()  # eq. 5 first, unchanged
+    shift = torch.tensor([0.3, -0.2])  # same error, different corners
+    moved, _ = with_error({"current": cur + shift, "desired": des + shift})
+    torch.testing.assert_close(moved[:, 24:], full[:, 24:])
+    other, _ = with_error({"current": cur, "desired": des + shift})
+    assert not torch.allclose(other[:, 24:], full[:, 24:])
+
+
+def test_corner_encoder_with_pose_appends_translation_and_two_rotation_columns(servo_obs):
+    obs = obs_to_tensors(servo_obs(2))
+    for with_error in (False, True):
+        plain, _ = CornerEncoder(with_error=with_error)(obs)
+        width = plain.shape[1]
+        enc = CornerEncoder(with_error=with_error, with_pose=True)
+        assert enc.feature_dim == width + 9
+        feature, _ = enc(obs)
+        assert feature.shape == (2, width + 9)
+        torch.testing.assert_close(feature[:, :width], plain, rtol=0, atol=0)
+        pose, tail = obs["pose"], feature[:, width:]
+        torch.testing.assert_close(tail[:, 0:3], pose[:, :3, 3], rtol=0, atol=0)  # t
+        torch.testing.assert_close(tail[:, 3:6], pose[:, :3, 0], rtol=0, atol=0)  # R column 0
+        torch.testing.assert_close(tail[:, 6:9], pose[:, :3, 1], rtol=0, atol=0)  # R column 1
+        with pytest.raises(ValueError, match="pose"):
+            enc({k: v for k, v in obs.items() if k != "pose"})
+
+
+@pytest.mark.parametrize(
+    ("key", "shape", "match"),
+    [
+        ("current", (2, 1, 5, 2), "current"),
+        ("current", (2, 2, 4, 2), "current"),
+        ("current", (2, 4, 2), "current"),
+        ("desired", (2, 4, 3), "desired"),
+        ("desired", (3, 4, 2), "desired"),
+    ],
+)
+def test_corner_encoder_bad_shapes_say_what_was_expected(key, shape, match):
+    obs = {"current": torch.zeros(2, 1, 4, 2), "desired": torch.zeros(2, 4, 2)}
+    obs[key] = torch.zeros(shape)
+    with pytest.raises(ValueError, match=match):
+        CornerEncoder()(obs)
+    with pytest.raises(ValueError, match="n_points >= 1"):
+        CornerEncoder(n_points=0)
+
+
+def test_corner_encoder_rejects_nan():
+    obs = {"current": torch.zeros(2, 1, 4, 2), "desired": torch.zeros(2, 4, 2)}
+    obs["desired"][1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        CornerEncoder()(obs)
