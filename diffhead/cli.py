@@ -1,11 +1,14 @@
-"""The `diffhead` command line: train, eval, compare, calibrate-detector, demo, toy (see
-`diffhead <verb> --help`)."""
+"""The `diffhead` command line: train, train-sequence, eval, compare, calibrate-detector, demo,
+toy (see `diffhead <verb> --help`). Every flag of a verb is read by that verb; results go where
+`--out` says (defaults under the current directory's eval_out/, compare_out/, demo_out/)."""
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
+import warnings
 from pathlib import Path
 
 
@@ -34,7 +37,8 @@ def _saved(out: str, policy) -> None:
     )
 
 
-# `train` flags that only one trainer reads: given to the other, they are refused, not ignored
+# `train` flags the online and static trainers read, refused by the deprecated
+# `train --backbone graphvs|graphdiffvs` spelling of `train-sequence`
 _ONLINE_ONLY = (
     "preset",
     "head",
@@ -48,6 +52,7 @@ _ONLINE_ONLY = (
     "n_obs",
     "warmup_frames",
 )
+# hidden `train` flags, kept for that deprecated spelling only: `train-sequence` has them
 _SEQUENCE_ONLY = ("init_weights", "init", "num_envs", "teacher")
 
 
@@ -64,35 +69,46 @@ def _refuse(args: argparse.Namespace, names: tuple[str, ...], where: str) -> Non
         raise ValueError(f"{' '.join(given)} {verb} not apply to {where}")
 
 
+def _deprecated(message: str) -> None:
+    """A DeprecationWarning for a deprecated spelling; `main` shows it on stderr (Python hides
+    DeprecationWarnings outside __main__ by default)."""
+    warnings.warn(message, DeprecationWarning, stacklevel=3)
+
+
+def _given(args: argparse.Namespace, **fields) -> dict:
+    """The config changes a training command asks for: `fields` and the flags every training
+    verb has (`_run_flags`), those given (not None)."""
+    every = {"frames": args.frames, "seed": args.seed, "checkpoint_every": args.checkpoint_every}
+    return {k: v for k, v in {**fields, **every}.items() if v is not None}
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from diffhead.adapters import ENCODERS
 
     if args.backbone in ENCODERS.backbones("sequence"):
+        _deprecated(
+            f"diffhead train --backbone {args.backbone} is deprecated: use "
+            f"diffhead train-sequence --backbone {args.backbone}"
+        )
         _refuse(args, _ONLINE_ONLY, f"--backbone {args.backbone} (the sequence trainer)")
         return _cmd_train_sequence(args)
     from diffhead.train import TrainConfig, train
     from diffhead.train.presets import preset
 
-    sequence = " / ".join(ENCODERS.backbones("sequence"))
-    where = f"--backbone {args.backbone or 'corners'} (the online trainer; {sequence} only)"
+    where = f"--backbone {args.backbone or 'corners'} (the online trainer; see train-sequence)"
     _refuse(args, _SEQUENCE_ONLY, where)
     cfg = preset(args.preset) if args.preset else TrainConfig()
-    changes = {
-        k: v
-        for k, v in {
-            "backbone": args.backbone,
-            "head": args.head,
-            "objective": args.objective,
-            "frames": args.frames,
-            "epochs": args.epochs,
-            "seed": args.seed,
-            "sampling": args.set,
-            "observation": args.observation,
-            "n_obs": args.n_obs,
-            "warmup_frames": args.warmup_frames,
-        }.items()
-        if v is not None
-    }
+    changes = _given(
+        args,
+        backbone=args.backbone,
+        head=args.head,
+        objective=args.objective,
+        epochs=args.epochs,
+        sampling=args.set,
+        observation=args.observation,
+        n_obs=args.n_obs,
+        warmup_frames=args.warmup_frames,
+    )
     if args.with_pose:
         changes["with_pose"] = True
     if args.no_error_features:
@@ -101,8 +117,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
         changes["prediction"] = args.prediction
     if args.static:
         changes["static"] = True
-    if args.checkpoint_every is not None:
-        changes["checkpoint_every"] = args.checkpoint_every
     final = {k: changes.get(k, getattr(cfg, k)) for k in ("static", "head", "frames")}
     if args.epochs is not None and not final["static"]:
         raise ValueError("--epochs applies to --static runs only (online runs count --frames)")
@@ -123,29 +137,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_sequence(args: argparse.Namespace) -> int:
-    from diffhead.train.sequence import SequenceConfig, train_sequence
+    from diffhead.train import sequence
 
-    changes = {
-        k: v
-        for k, v in {
-            "frames": args.frames,
-            "seed": args.seed,
-            "init_weights": args.init_weights,
-            "num_envs": args.num_envs,
-            "sampling": (args.set,) if args.set else None,
-            "teacher": args.teacher,
-        }.items()
-        if v is not None
-    }
+    changes = _given(
+        args,
+        init_weights=args.init_weights,
+        num_envs=args.num_envs,
+        sampling=tuple(args.set) if args.set else None,
+        teacher=args.teacher,
+    )
     if args.init is not None and not args.init_weights:
         raise ValueError("--init needs --init-weights (the CNS release weights to start from)")
     if args.init_weights:
         changes["init"] = args.init or "cns-encoder"
-    if args.checkpoint_every is not None:
-        changes["checkpoint_every"] = args.checkpoint_every
-    cfg = SequenceConfig(backbone=args.backbone, **changes)
+    cfg = sequence.SequenceConfig(backbone=args.backbone or "graphvs", **changes)
     _threads(args.threads)
-    _saved(args.out, train_sequence(cfg, args.out, progress=not args.quiet))
+    _saved(args.out, sequence.train_sequence(cfg, args.out, progress=not args.quiet))
     return 0
 
 
@@ -153,6 +160,11 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from diffhead.adapters import ServoPolicy
     from diffhead.bench.compare import compare, format_table
 
+    if args.backbone is not None:
+        _deprecated(
+            "diffhead compare --backbone is deprecated and does nothing: compare always "
+            "runs GraphVS against GraphDiffVS (--checkpoints names the two)"
+        )
     _threads(args.threads)
     sources = args.checkpoints or ["graphvs", "graphdiffvs"]
     policies = {
@@ -273,6 +285,28 @@ def _observation(spec: str) -> str:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def _set_mixes() -> list[str]:
+    """--set choices: one sampling set or several mixed, letters in table order."""
+    from diffhead.sim import SAMPLING_SETS
+
+    names = sorted(SAMPLING_SETS)
+    return ["".join(c) for k in range(1, len(names) + 1) for c in itertools.combinations(names, k)]
+
+
+def _run_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of every training verb: budget, seed, run folder, checkpoints, progress."""
+    p.add_argument("--frames", type=int, help="frame budget (labelled frames collected)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out", required=True, help="run folder (resumes what is there)")
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        help="frames between resume checkpoints "
+        "(default: the config's; a killed run loses at most this much)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from diffhead.adapters import DECODERS, ENCODERS
     from diffhead.control import CONTROLLERS
@@ -288,36 +322,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="verb", required=True)
 
-    t = sub.add_parser("train", help="train a servo policy (online by default)")
+    online, sequence = ENCODERS.backbones("online"), ENCODERS.backbones("sequence")
+    t = sub.add_parser(
+        "train",
+        help="train a corner-MLP policy, online (paper Algorithm 1) or --static",
+        description="Online or static training of a registered online backbone "
+        f"({', '.join(online)}); GraphVS / GraphDiffVS train with `diffhead train-sequence`.",
+    )
     t.add_argument(
         "--preset",
         help="a shipped checkpoint's preset: diffusionvs, "
         "diffusionvs-ddpm, regression, diffusionvs-pose, regression-pose",
     )
-    sequence = ENCODERS.backbones("sequence")
     t.add_argument(
         "--backbone",
-        choices=ENCODERS.backbones("online") + sequence,
-        help=f"{' / '.join(sequence)}: the CNS-style sequence trainer (2x2 board)",
+        choices=online + sequence,
+        metavar="{" + ",".join(online) + "}",
+        help=f"encoder (default corners; {' / '.join(sequence)} here are a deprecated "
+        "spelling of train-sequence)",
     )
-    t.add_argument(
-        "--init-weights",
-        help="graphvs/graphdiffvs: start the encoder + backbone "
-        "from the CNS release weights at this path",
-    )
-    t.add_argument(
-        "--init",
-        choices=["cns-encoder", "cns"],
-        help="with --init-weights: cns-encoder (default) gives both arms a random "
-        "decoder; cns also keeps CNS's GraphVS decoder",
-    )
-    t.add_argument("--num-envs", type=int, help="graphvs/graphdiffvs: parallel envs")
-    t.add_argument(
-        "--teacher",
-        choices=["pbvs", "hybrid"],
-        help="graphvs/graphdiffvs: straight-line PBVS (default, CNS's) or the "
-        "visibility-keeping hybrid expert",
-    )
+    # the deprecated spelling's flags (see train-sequence), refused for online runs
+    t.add_argument("--init-weights", help=argparse.SUPPRESS)
+    t.add_argument("--init", choices=["cns-encoder", "cns"], help=argparse.SUPPRESS)
+    t.add_argument("--num-envs", type=int, help=argparse.SUPPRESS)
+    t.add_argument("--teacher", choices=["pbvs", "hybrid"], help=argparse.SUPPRESS)
     t.add_argument("--head", choices=DECODERS.names("online"))
     t.add_argument("--objective", choices=["flow", "ddpm", "shortcut"])
     t.add_argument("--with-pose", action="store_true", help="append the true relative pose")
@@ -333,7 +361,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="flow head output (default data; velocity = Algorithm 1 unweighted)",
     )
     t.add_argument("--epochs", type=int, help="static: passes over the dataset")
-    t.add_argument("--frames", type=int, help="frame budget (labelled frames collected)")
     t.add_argument(
         "--warmup-frames",
         type=int,
@@ -342,7 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--set",
-        choices=["A", "B", "C", "AB", "ABC"],
+        choices=_set_mixes(),
         help="sampling set to train on (several letters: mixed per env)",
     )
     t.add_argument(
@@ -353,16 +380,39 @@ def build_parser() -> argparse.ArgumentParser:
         "from the true state)",
     )
     t.add_argument("--n-obs", type=int, help="frames of corner history the policy reads")
-    t.add_argument("--seed", type=int)
-    t.add_argument("--out", required=True, help="run folder (resumes what is there)")
-    t.add_argument(
-        "--checkpoint-every",
-        type=int,
-        help="frames between resume checkpoints "
-        "(default: the config's; a killed run loses at most this much)",
-    )
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    _run_flags(t)
     t.set_defaults(fn=_cmd_train)
+
+    q = sub.add_parser(
+        "train-sequence",
+        help="train GraphVS / GraphDiffVS on-policy with truncated BPTT, as CNS trains",
+        description="Sequence training of a registered sequence backbone "
+        f"({', '.join(sequence)}) on the 2x2 board.",
+    )
+    q.add_argument("--backbone", choices=sequence, default="graphvs", help="default graphvs")
+    q.add_argument(
+        "--init-weights",
+        help="start the encoder + backbone from the CNS release weights at this path",
+    )
+    q.add_argument(
+        "--init",
+        choices=["cns-encoder", "cns"],
+        help="with --init-weights: cns-encoder (default) gives both arms a random "
+        "decoder; cns also keeps CNS's GraphVS decoder",
+    )
+    q.add_argument("--num-envs", type=int, help="parallel envs (split evenly over the sets)")
+    q.add_argument(
+        "--teacher",
+        choices=["pbvs", "hybrid"],
+        help="straight-line PBVS (default, CNS's) or the visibility-keeping hybrid expert",
+    )
+    q.add_argument(
+        "--set",
+        choices=_set_mixes(),
+        help="sampling sets to train on (default ABC; the envs split evenly over them)",
+    )
+    _run_flags(q)
+    q.set_defaults(fn=_cmd_train_sequence)
 
     e = sub.add_parser("eval", help="evaluate a checkpoint or a classical controller")
     who = e.add_mutually_exclusive_group(required=True)
@@ -394,7 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(fn=_cmd_eval)
 
     c = sub.add_parser("compare", help="Table III: GraphVS vs GraphDiffVS on Sets A, B, C")
-    c.add_argument("--backbone", choices=ENCODERS.names("sequence"), default="graphvs")
+    c.add_argument("--backbone", help=argparse.SUPPRESS)  # deprecated: always the pair
     c.add_argument("--sets", nargs="+", default=["A", "B", "C"], choices=["A", "B", "C"])
     c.add_argument("--trials", type=int, default=100)
     c.add_argument("--seed", type=int, default=0)
@@ -455,10 +505,12 @@ def main(argv: list[str] | None = None) -> int:
     `diffhead: error: ...` and exits 2, as argparse does for a bad argument."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.fn(args))
-    except (ValueError, OSError, FloatingPointError) as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
+    with warnings.catch_warnings():  # a deprecated spelling is shown, not filtered out
+        warnings.filterwarnings("default", category=DeprecationWarning, module=r"diffhead\b")
+        try:
+            return int(args.fn(args))
+        except (ValueError, OSError, FloatingPointError) as err:
+            parser.exit(2, f"{parser.prog}: error: {err}\n")
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ from torch import nn
 from diffhead.adapters import retrofit
 from diffhead.bench import evaluate
 from diffhead.obs import ServoObs
-from diffhead.sim import ServoEnv
+from diffhead.sim import Episodes, ServoEnv
 
 
 class CornerServoNet(nn.Module):
@@ -72,12 +72,11 @@ def train(net: nn.Module, loss_fn, seconds: float, seed: int, envs: int = 64) ->
     net (10% of episodes still expert-driven). One Adam step of 256 labelled frames per
     control step, from the last 100k frames. Returns the frames collected."""
     torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
     env = ServoEnv(envs, "A", seed=seed)
     obs = env.reset()
+    episodes = Episodes(env, 0.1, np.random.default_rng(seed))  # restarts, who drives
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     xs, ys, frames = [], [], 0
-    by_expert = rng.random(envs) < 0.1
     start = time.perf_counter()
     while (elapsed := time.perf_counter() - start) < seconds:
         x, y = corner_input(obs), env.expert()
@@ -87,13 +86,8 @@ def train(net: nn.Module, loss_fn, seconds: float, seed: int, envs: int = 64) ->
         twist = y
         if elapsed > 0.2 * seconds:
             with torch.no_grad():
-                own = net.eval()(x).double().numpy()
-            twist = np.where(by_expert[:, None], y, own)
-        obs, info = env.step(twist)
-        restart = info["done"] | ((info["te"] < 1e-3) & (info["re"] < 0.1))
-        if restart.any():
-            obs = env.reset(mask=restart)
-            by_expert[restart] = rng.random(int(restart.sum())) < 0.1
+                twist = episodes.drive(y, net.eval()(x).double().numpy())
+        obs, _, _ = episodes.step(twist)
         bx, by = torch.cat(xs), torch.cat(ys)
         idx = torch.randint(len(bx), (256,))
         net.train()

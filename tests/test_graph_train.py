@@ -21,7 +21,13 @@ from diffhead.backbones.graphvs import GraphVS, GraphVSDecoder
 from diffhead.bench.compare import PAPER_TABLE3, compare, format_table
 from diffhead.control import PBVS, Expert, pbvs_pose
 from diffhead.sim import BOARD_PRESETS, ServoEnv
-from diffhead.train.sequence import SequenceConfig, SequenceRun, build_graph_net, teacher_twist
+from diffhead.train.sequence import (
+    SequenceConfig,
+    SequenceRun,
+    SetBlocks,
+    build_graph_net,
+    teacher_twist,
+)
 
 BOARD = BOARD_PRESETS["grid2x2"].to_dict()
 CNS_WEIGHTS = Path(__file__).resolve().parents[1].parent / "shared/cns/cns_state_dict.pth"
@@ -149,6 +155,29 @@ def test_sequence_trainer_resumes_a_killed_run(tmp_path, monkeypatch):
     assert ServoPolicy.load(tmp_path / "policy").config() == policy.config()
     with pytest.raises(ValueError, match="another config"):
         SequenceRun(_cfg(seed=2), tmp_path, progress=False)
+
+
+def test_the_sequence_draw_is_one_env_per_set_block_with_its_own_generator():
+    """SetBlocks gives one ServoEnv the episodes that a ServoEnv per set (seed + 7919 k, set
+    by set) would start: the draw of every sequence run so far, restarts included."""
+    sets, per_set, seed = ("A", "B", "C"), 2, 11
+    env = ServoEnv(3 * per_set, sets, board="grid2x2", seed=seed)
+    draw = SetBlocks(sets, env, seed)
+    parts = [
+        ServoEnv(per_set, s, board="grid2x2", seed=seed + 7919 * k) for k, s in enumerate(sets)
+    ]
+    env.reset(episodes=draw())
+    for part in parts:
+        part.reset()
+    mask = np.array([True, False, False, False, True, True])
+    env.reset(mask=mask, episodes=draw(mask))
+    for k, part in enumerate(parts):
+        block = mask[k * per_set : (k + 1) * per_set]
+        if block.any():
+            part.reset(mask=block)
+    for got, field in ((env.T_wc, "T_wc"), (env.T_wd, "T_wd")):
+        want = np.concatenate([getattr(p, field) for p in parts])
+        np.testing.assert_array_equal(got, want)
 
 
 def test_a_budget_that_does_not_divide_ends_with_a_validated_row(tmp_path):

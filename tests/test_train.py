@@ -3,6 +3,7 @@ online / static runs that improve the policy, log, and resume after a kill."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -12,7 +13,8 @@ import torch
 
 from diffhead.adapters import ServoPolicy
 from diffhead.bench import evaluate
-from diffhead.sim import ServoEnv
+from diffhead.sim import Episodes, ServoEnv
+from diffhead.sim.rollout import SUCCESS_RE, SUCCESS_TE
 from diffhead.train import (
     Collector,
     Learner,
@@ -23,6 +25,7 @@ from diffhead.train import (
     transition_specs,
 )
 from diffhead.train.presets import PRESETS, preset
+from diffhead.train.sequence import SequenceConfig
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "diffhead" / "checkpoints"
 
@@ -148,6 +151,31 @@ def test_collector_draws_expert_driven_episodes_at_the_given_fraction():
         Collector(ServoEnv(2, "A"), policy, expert_fraction=1.5)
 
 
+def test_episodes_restart_what_ended_and_redraw_only_those_drivers():
+    env = ServoEnv(64, "A", seed=2, max_steps=5)
+    env.reset()
+    episodes = Episodes(env, 0.5, np.random.default_rng(0))
+    first = episodes.by_expert.copy()
+    assert 0 < first.sum() < 64
+    twin = np.random.default_rng(0)
+    np.testing.assert_array_equal(first, twin.random(64) < 0.5)  # one uniform per env
+    for step in range(1, 6):
+        before = episodes.by_expert.copy()
+        obs, info, restart = episodes.step(env.expert())
+        ended = info["done"] | ((info["te"] < SUCCESS_TE) & (info["re"] < SUCCESS_RE))
+        np.testing.assert_array_equal(restart, ended)
+        assert restart.all() == (step == 5)  # the 5-step timeout ends every episode
+        np.testing.assert_array_equal(episodes.by_expert[~restart], before[~restart])
+        assert (env.steps[restart] == 0).all() and (env.steps[~restart] == step).all()
+    assert episodes.episodes == 64 and episodes.successes == 0 and episodes.feature_losses == 0
+    np.testing.assert_array_equal(episodes.by_expert, twin.random(64) < 0.5)  # redrawn
+    np.testing.assert_array_equal(
+        episodes.drive(np.ones((64, 6)), np.zeros((64, 6)))[:, 0], episodes.by_expert
+    )
+    with pytest.raises(ValueError, match=r"expert_fraction must be in \[0, 1\]"):
+        Episodes(env, 1.5, np.random.default_rng(0))
+
+
 def test_learner_schedule_and_ema():
     torch.manual_seed(0)
     net = torch.nn.Linear(3, 1)
@@ -198,6 +226,25 @@ def test_train_config_errors_name_the_valid_choices(changes, match):
         TrainConfig(**changes)
 
 
+@pytest.mark.parametrize("config", [TrainConfig, SequenceConfig])
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"frames": 0}, "frames must be an int >= 1, got 0"),
+        ({"eval_trials": True}, "eval_trials must be an int, got True"),
+        ({"checkpoint_every": -5}, "checkpoint_every must be an int >= 1"),
+        ({"eval_seed": -1}, "eval_seed must be >= 0"),
+        ({"lr": -1e-3}, "lr must be > 0"),
+        ({"expert_fraction": 2.0}, r"expert_fraction must be in \[0, 1\]"),
+        ({"steps": 0}, "steps must be None or an int >= 1"),
+        ({"ema_decay": 1.5}, r"ema_decay must be in \[0, 1\) or None"),
+    ],
+)
+def test_every_training_config_checks_the_shared_fields_alike(config, changes, match):
+    with pytest.raises(ValueError, match=match):
+        config(**changes)
+
+
 def test_train_config_rejects_an_unknown_sampling_set():
     with pytest.raises(ValueError, match="A, B, C"):
         TrainConfig(sampling="D")
@@ -237,6 +284,33 @@ def test_train_config_round_trips_and_presets_cover_the_shipped_names():
 
 
 # ---------------------------------------------------------------- runs
+
+_DATA = Path(__file__).resolve().parent / "data"
+_spec = importlib.util.spec_from_file_location(
+    "record_train_reference", _DATA / "record_train_reference.py"
+)
+reference = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(reference)
+TRAIN_PINS = json.loads((_DATA / "train_reference.json").read_text())
+
+
+def test_every_reference_run_is_pinned():
+    assert set(TRAIN_PINS) == set(reference.REFERENCE_RUNS)
+
+
+@pytest.mark.parametrize("name", sorted(reference.REFERENCE_RUNS))
+def test_a_tiny_run_trains_the_recorded_weights_and_log_bit_for_bit(tmp_path, name):
+    """The online, static and sequence trainers give, for a fixed config and seed, the weights
+    and log rows recorded in data/train_reference.json (written by the trainers before they
+    shared one run skeleton): refactoring a trainer must not change what it trains."""
+    kind, fields = reference.REFERENCE_RUNS[name]
+    got = reference.fingerprint(kind, fields, tmp_path)
+    pin = TRAIN_PINS[name]
+    assert got["frames"] == pin["frames"]
+    assert got["last_loss"] == pin["last_loss"]
+    assert got["rows_sha256"] == pin["rows_sha256"]
+    assert got["published_sha256"] == pin["published_sha256"]
+
 
 # A tiny online run that shows learning in ~10-20 s on 2 loaded cores. The "w/ Pose" input makes
 # the expert map nearly linear, so ~900 updates of a width-128 net already servo; without the

@@ -12,6 +12,7 @@ from diffhead.sim.board import BOARD_PRESETS, TagBoard, as_board
 from diffhead.sim.camera import Camera
 from diffhead.sim.env import ServoEnv
 from diffhead.sim.observation import OBSERVATION_MODELS, ObservationModel, make_observation
+from diffhead.sim.rollout import Episodes
 from diffhead.sim.sampling import SAMPLE_MARGIN_PX, SAMPLING_SETS, SamplingSet, get_sampling_set
 
 _LAZY = {
@@ -34,6 +35,7 @@ __all__ = [
     "SAMPLE_MARGIN_PX",
     "SAMPLING_SETS",
     "Camera",
+    "Episodes",
     "ImageObserver",
     "OBSERVATION_MODELS",
     "ObservationModel",

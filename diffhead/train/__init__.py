@@ -1,6 +1,9 @@
-"""Training: a replay buffer, collectors (envs + a policy copy), a learner, online and static
-runs (`train(TrainConfig(...), out_dir)`)."""
+"""Training: a replay buffer, collectors (envs + a policy copy), a learner, and the runs that
+share one skeleton (`base.RunConfig`, `base.RunBase`): online and static runs
+(`train(TrainConfig(...), out_dir)`) and sequence runs of GraphVS / GraphDiffVS
+(`train_sequence(SequenceConfig(...), out_dir)`)."""
 
+from .base import RunBase, RunConfig
 from .buffer import ReplayBuffer
 from .collect import Collector, transition_specs
 from .config import TrainConfig
@@ -12,6 +15,8 @@ __all__ = [
     "Learner",
     "ReplayBuffer",
     "Run",
+    "RunBase",
+    "RunConfig",
     "TrainConfig",
     "build_policy",
     "train",

@@ -11,9 +11,9 @@ import numpy as np
 import torch
 
 from diffhead.obs import ServoObs
+from diffhead.sim.rollout import SUCCESS_RE, SUCCESS_TE, Episodes
 
-SUCCESS_TE = 1e-3  # m: an episode that reaches TE < 1 mm and RE < 0.1 deg restarts
-SUCCESS_RE = 0.1  # deg
+__all__ = ["SUCCESS_RE", "SUCCESS_TE", "Collector", "transition_specs"]
 
 
 def transition_specs(n_obs: int, n_points: int, horizon: int) -> dict:
@@ -57,16 +57,19 @@ class Collector:
     def __init__(
         self, env, policy=None, *, horizon: int = 1, expert_fraction: float = 0.1, seed: int = 0
     ) -> None:
-        if not 0.0 <= expert_fraction <= 1.0:
-            raise ValueError(f"expert_fraction must be in [0, 1], got {expert_fraction}")
         self.env, self.policy, self.horizon = env, policy, int(horizon)
-        self.expert_fraction = 1.0 if policy is None else float(expert_fraction)
-        self.rng = np.random.default_rng(seed)
         self.obs = env.reset(seed=seed)
         if policy is not None:
             policy.reset()
-        self.by_expert = self.rng.random(env.num_envs) < self.expert_fraction
-        self.episodes = self.successes = self.feature_losses = 0
+        fraction = 1.0 if policy is None else expert_fraction
+        self.rollout = Episodes(env, fraction, np.random.default_rng(seed))
+
+    # the episode counters and draws live in `rollout` (diffhead.sim.rollout.Episodes)
+    by_expert = property(lambda self: self.rollout.by_expert, doc="(B,) bool: expert drives")
+    expert_fraction = property(lambda self: self.rollout.expert_fraction)
+    episodes = property(lambda self: self.rollout.episodes, doc="episodes ended so far")
+    successes = property(lambda self: self.rollout.successes)
+    feature_losses = property(lambda self: self.rollout.feature_losses)
 
     def load_weights(self, state_dict: dict[str, torch.Tensor]) -> None:
         """Take the learner's latest weights; NaN or inf weights raise FloatingPointError
@@ -92,15 +95,7 @@ class Collector:
             if self.policy is not None and not self.by_expert.all():
                 student = self.policy.act(self.obs)
                 twist[~self.by_expert] = student[~self.by_expert]
-            self.obs, info = self.env.step(twist)
-            success = (info["te"] < SUCCESS_TE) & (info["re"] < SUCCESS_RE)
-            restart = info["done"] | success
-            if restart.any():
-                self.episodes += int(restart.sum())
-                self.successes += int(success.sum())
-                self.feature_losses += int(info["feature_loss"].sum())
-                self.obs = self.env.reset(mask=restart)
-                if self.policy is not None:
-                    self.policy.reset(mask=restart)
-                self.by_expert[restart] = self.rng.random(int(restart.sum())) < self.expert_fraction
+            self.obs, _, restart = self.rollout.step(twist)
+            if self.policy is not None and restart.any():
+                self.policy.reset(mask=restart)
         return {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}

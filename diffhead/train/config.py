@@ -4,16 +4,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from diffhead._config import DictConfig, check_fields
 from diffhead.adapters import DECODERS, ENCODERS
 from diffhead.sim.observation import check_observation, legacy_observation
 from diffhead.sim.sampling import SAMPLING_SETS
+
+from .base import RunConfig
 
 OBJECTIVES = ("flow", "ddpm", "shortcut")
 
 
 @dataclass(frozen=True)
-class TrainConfig(DictConfig):
+class TrainConfig(RunConfig):
     """A training run (online by default, paper Algorithm 1; `static=True` for the baseline).
 
     Budget: `frames` labelled frames are collected in total (online: while the student acts;
@@ -65,15 +66,19 @@ class TrainConfig(DictConfig):
     checkpoint_every: int = 50_000
     seed: int = 0
 
+    POSITIVE_INTS = RunConfig.POSITIVE_INTS + (
+        "n_obs",
+        "horizon",
+        "batch_size",
+        "frames_per_update",
+        "epochs",
+        "buffer_capacity",
+        "sync_every",
+    )
+    NON_NEGATIVE = RunConfig.NON_NEGATIVE + ("warmup_frames", "lr_warmup")
+
     def __post_init__(self) -> None:
-        check_fields(self)  # types, finite floats, no fractional ints
-        for name in ("depth", "warmup_frames", "eval_seed", "seed"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.steps is not None and self.steps < 1:
-            raise ValueError(f"steps must be None or an int >= 1, got {self.steps}")
-        if self.weight_decay < 0:
-            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
+        self.check()  # types, the shared fields, ints >= 1, numbers >= 0 (RunConfig)
         for name, valid in (
             ("backbone", ENCODERS.backbones("online")),
             ("head", DECODERS.names("online")),
@@ -83,38 +88,14 @@ class TrainConfig(DictConfig):
                 raise ValueError(
                     f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(valid)}"
                 )
-        for name in (
-            "frames",
-            "num_envs",
-            "n_obs",
-            "horizon",
-            "width",
-            "batch_size",
-            "frames_per_update",
-            "epochs",
-            "buffer_capacity",
-            "sync_every",
-            "log_every",
-            "eval_every",
-            "eval_trials",
-            "checkpoint_every",
-        ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         if self.n_act is not None and not 1 <= self.n_act <= self.horizon:
             raise ValueError(f"n_act must be in [1, horizon={self.horizon}], got {self.n_act}")
-        if not 0.0 <= self.expert_fraction <= 1.0:
-            raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
         if self.prediction is not None and (self.head, self.objective) != ("diffusion", "flow"):
             raise ValueError("prediction applies to the flow diffusion head only")
-        if self.lr <= 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.warmup_frames < 0 or (self.warmup_frames >= self.frames and not self.static):
+        if self.warmup_frames >= self.frames and not self.static:
             raise ValueError(f"warmup_frames must be in [0, frames), got {self.warmup_frames}")
         if (
-            not isinstance(self.sampling, str)
-            or not self.sampling
+            not self.sampling
             or any(c not in SAMPLING_SETS for c in self.sampling)
             or len(set(self.sampling)) != len(self.sampling)
         ):
@@ -122,15 +103,9 @@ class TrainConfig(DictConfig):
                 f"sampling must name sets of {', '.join(SAMPLING_SETS)} (one, or "
                 f"several mixed, e.g. 'ABC'), got {self.sampling!r}"
             )
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
-            raise ValueError(f"seed must be an int, got {self.seed!r}")
         check_observation(self.observation)
-        if self.init is not None and not (isinstance(self.init, str) and self.init):
+        if self.init is not None and not self.init:
             raise ValueError(f"init must be a checkpoint path or name, got {self.init!r}")
-        if self.ema_decay is not None and not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"ema_decay must be in [0, 1) or None, got {self.ema_decay}")
-        if not isinstance(self.lr_warmup, int) or self.lr_warmup < 0:
-            raise ValueError(f"lr_warmup must be an int >= 0 updates, got {self.lr_warmup!r}")
 
     @property
     def total_updates(self) -> int:

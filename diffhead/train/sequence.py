@@ -35,25 +35,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
-from diffhead._config import DictConfig, check_fields
 from diffhead.adapters import ENCODERS, ServoPolicy, graphdiffvs, graphvs_policy, obs_to_tensors
 from diffhead.backbones.graphvs import GraphVS
-from diffhead.control import HYBRID_IMAGE_WEIGHT, hybrid_points, pbvs_pose
+from diffhead.control import BOARD_CLEARANCE, HYBRID_IMAGE_WEIGHT, hybrid_points, pbvs_pose
 from diffhead.obs import ServoObs
-from diffhead.sim import BOARD_PRESETS, ServoEnv
+from diffhead.sim import BOARD_PRESETS, Episodes, ServoEnv, get_sampling_set
 
-from .collect import SUCCESS_RE, SUCCESS_TE
+from .base import RunBase, RunConfig
 from .learn import Learner
-from .runlog import RunFolder, next_boundary
 
 TEACHERS = ("pbvs", "hybrid")
 INITS = ("scratch", "cns-encoder", "cns")
@@ -65,7 +61,7 @@ the codec's default [1e-4, 5] (|v|/d <= 4.1, |w| <= pi on Sets A, B, C)."""
 
 
 @dataclass(frozen=True)
-class SequenceConfig(DictConfig):
+class SequenceConfig(RunConfig):
     """A sequence-training run (validated; saved next to its results).
 
     frames: labelled frames (env steps x envs) in total; `num_envs` envs are split evenly over
@@ -103,10 +99,14 @@ class SequenceConfig(DictConfig):
     checkpoint_every: int = 20_000
     seed: int = 1
 
+    POSITIVE_INTS = RunConfig.POSITIVE_INTS + ("tbptt", "hidden")
+    NON_NEGATIVE = RunConfig.NON_NEGATIVE + ("warmup",)
+    POSITIVE = RunConfig.POSITIVE + ("gain", "grad_clip")
+
     def __post_init__(self) -> None:
         if isinstance(self.sampling, (list, tuple)):
             object.__setattr__(self, "sampling", tuple(self.sampling))
-        check_fields(self)  # types, finite floats, no fractional ints
+        self.check()  # types, the shared fields, ints >= 1, numbers >= 0 and > 0 (RunConfig)
         if self.backbone not in ENCODERS.backbones("sequence"):
             raise ValueError(
                 f"unknown backbone {self.backbone!r}; valid: "
@@ -122,37 +122,11 @@ class SequenceConfig(DictConfig):
             )
         if not self.sampling or not set(self.sampling) <= {"A", "B", "C"}:
             raise ValueError(f"sampling must name sets among A, B, C, got {self.sampling}")
-        for name in (
-            "frames",
-            "num_envs",
-            "tbptt",
-            "hidden",
-            "width",
-            "eval_every",
-            "eval_trials",
-            "log_every",
-            "checkpoint_every",
-        ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
         if self.num_envs % len(self.sampling):
             raise ValueError(
                 f"num_envs={self.num_envs} must split evenly over the "
                 f"{len(self.sampling)} sets {self.sampling}"
             )
-        if not 0.0 <= self.expert_fraction <= 1.0:
-            raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
-        for name in ("gain", "lr", "grad_clip"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("warmup", "depth", "weight_decay", "eval_seed", "seed"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.steps is not None and self.steps < 1:
-            raise ValueError(f"steps must be None or an int >= 1, got {self.steps}")
-        if self.ema_decay is not None and not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"ema_decay must be in [0, 1) or None, got {self.ema_decay}")
 
     @property
     def frames_per_update(self) -> int:
@@ -179,7 +153,9 @@ def teacher_twist(obs: ServoObs, teacher: str, gain: float) -> np.ndarray:
     if teacher == "pbvs":
         return pbvs_pose(obs.pose, gain)
     if teacher == "hybrid":
-        return hybrid_points(obs.points, obs.points_star, gain, HYBRID_IMAGE_WEIGHT)
+        return hybrid_points(
+            obs.points, obs.points_star, gain, HYBRID_IMAGE_WEIGHT, clearance=BOARD_CLEARANCE
+        )
     raise ValueError(f"unknown teacher {teacher!r}; valid: {', '.join(TEACHERS)}")
 
 
@@ -213,84 +189,54 @@ def build_graph_policy(cfg: SequenceConfig) -> ServoPolicy:
     )
 
 
-class SetMixEnv:
-    """Several ServoEnvs (one per sampling set) stepped as one batch: envs are ordered set by
-    set, `per_set` each. Same reset(mask)/step(twist) interface as ServoEnv."""
+class SetBlocks:
+    """The sequence trainer's episode draw: env j of `num_envs` starts its episodes from set
+    `sets[j // per_set]`, each set drawing (start, goal) pose pairs from a generator of its own
+    seeded `seed + 7919 k`. This is the draw every sequence run has used (the shipped GraphVS
+    and GraphDiffVS runs included), kept so that a config reproduces its run bit for bit;
+    `ServoEnv(num_envs, sets)` alone interleaves the sets and shares one generator.
 
-    def __init__(self, sets: tuple[str, ...], per_set: int, board: str, seed: int) -> None:
-        self.envs = [
-            ServoEnv(per_set, s, board=board, seed=seed + 7919 * k) for k, s in enumerate(sets)
-        ]
-        self.per_set, self.num_envs = per_set, per_set * len(sets)
+    `draw(mask)` -> pairs with `start`, `goal` (B, 4, 4) T_wc for `ServoEnv.reset(episodes=)`:
+    fresh pairs for the envs of the (B,) bool `mask` (all when None), the identity elsewhere.
+    """
 
-    def _split(self, a: np.ndarray) -> list[np.ndarray]:
-        return [a[k * self.per_set : (k + 1) * self.per_set] for k in range(len(self.envs))]
+    def __init__(self, sets: tuple[str, ...], env: ServoEnv, seed: int) -> None:
+        self.sets = [get_sampling_set(s) for s in sets]
+        self.rngs = [np.random.default_rng(seed + 7919 * k) for k in range(len(sets))]
+        self.num_envs, self.per_set = env.num_envs, env.num_envs // len(sets)
+        self.board, self.camera = env.board, env.camera
 
-    def reset(self, mask: np.ndarray | None = None) -> ServoObs:
-        masks = [None] * len(self.envs) if mask is None else self._split(mask)
-        return _cat(
-            [
-                e.reset(mask=m) if m is None or m.any() else e.observe()
-                for e, m in zip(self.envs, masks, strict=True)
-            ]
-        )
-
-    def step(self, twist: np.ndarray) -> tuple[ServoObs, dict[str, np.ndarray]]:
-        out = [e.step(t) for e, t in zip(self.envs, self._split(twist), strict=True)]
-        info = {k: np.concatenate([i[k] for _, i in out]) for k in out[0][1]}
-        return _cat([o for o, _ in out]), info
-
-
-def _cat(parts: list[ServoObs]) -> ServoObs:
-    return ServoObs(
-        **{
-            f.name: np.concatenate([getattr(p, f.name) for p in parts])
-            for f in dataclasses.fields(ServoObs)
-        }
-    )
+    def __call__(self, mask: np.ndarray | None = None) -> SimpleNamespace:
+        start = np.broadcast_to(np.eye(4), (self.num_envs, 4, 4)).copy()
+        goal = start.copy()
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else mask
+        n = self.per_set
+        for k, (sampling, rng) in enumerate(zip(self.sets, self.rngs, strict=True)):
+            rows = k * n + np.flatnonzero(mask[k * n : (k + 1) * n])
+            if len(rows):
+                start[rows] = sampling.sample(len(rows), rng, self.board, self.camera)
+                goal[rows] = sampling.sample(len(rows), rng, self.board, self.camera)
+        return SimpleNamespace(start=start, goal=goal)
 
 
-class SequenceRun:
-    """One sequence-training run in a folder (resumes what is there)."""
+class SequenceRun(RunBase):
+    """One sequence-training run in a folder (resumes what is there; the counters, log,
+    checkpoints and resume are `RunBase`'s). It keeps no replay buffer."""
 
-    def __init__(self, cfg: SequenceConfig, out: str | Path, *, progress: bool = True) -> None:
-        self.cfg, self.out, self.progress = cfg, Path(out), progress
-        self.folder = RunFolder(self.out)  # locked until train() ends or close()
-        self.policy = build_graph_policy(cfg)
-        self.learner = Learner(
-            self.policy,
-            lr=cfg.lr,
-            weight_decay=cfg.weight_decay,
-            warmup=cfg.warmup,
-            total_updates=cfg.total_updates,
-            grad_clip=cfg.grad_clip,
-            ema_decay=cfg.ema_decay,
-        )
-        self.frames, self.rows = 0, []
-        self.losses: list[float] = []  # since the last log row
-        self.episodes = self.successes = 0  # training episodes so far
-        self.started = time.perf_counter()
-        try:
-            self.resumed = self._resume()
-        except BaseException:
-            self.folder.close()
-            raise
-        if progress and self.resumed is not None:
-            print(f"resuming {self.out} at frame {self.frames} of {cfg.frames}", file=sys.stderr)
+    NO_LOSS = math.nan  # its logs' layout since 0.1 (RunBase)
+    ALWAYS_EPISODE_SUCCESS = True
 
-    def train(self) -> ServoPolicy:
-        """Run to the end of the frame budget; returns the published (EMA) policy, saved. The
-        run folder's lock is released when this returns or raises."""
-        try:
-            while not self._segment():
-                self._save_resume()
-            return self.finish()
-        finally:
-            self.close()
+    def _build(self) -> tuple[ServoPolicy, Learner, None]:
+        cfg = self.cfg
+        policy = build_graph_policy(cfg)
+        return policy, self._learner(policy, warmup=cfg.warmup, grad_clip=cfg.grad_clip), None
 
-    def close(self) -> None:
-        """Release the run folder's lock."""
-        self.folder.close()
+    def _train(self) -> None:
+        while not self._segment():
+            self._save_resume()
+
+    def _done(self) -> bool:
+        return self.frames >= self.cfg.frames or self.learner.updates >= self.cfg.total_updates
 
     def _segment(self) -> bool:
         """Train from here to the next checkpoint boundary or the end of the budget, from fresh
@@ -298,25 +244,17 @@ class SequenceRun:
         cfg = self.cfg
         enc, dec = self.policy.encoder, self.policy.decoder
         seed = 1000 * cfg.seed + self.frames + 1
-        env = SetMixEnv(cfg.sampling, cfg.num_envs // len(cfg.sampling), cfg.board, seed)
-        rng = np.random.default_rng(seed)
+        env = ServoEnv(cfg.num_envs, cfg.sampling, board=cfg.board, seed=seed)
+        draw = SetBlocks(cfg.sampling, env, seed)
+        episodes = Episodes(env, cfg.expert_fraction, np.random.default_rng(seed), draw=draw)
         gen = torch.Generator().manual_seed(seed)
         torch.manual_seed(seed)
-        obs, state = env.reset(), None
-        by_expert = rng.random(env.num_envs) < cfg.expert_fraction
-        next_log, next_eval, next_ckpt = (
-            next_boundary(self.frames, e)
-            for e in (cfg.log_every, cfg.eval_every, cfg.checkpoint_every)
-        )
-        bar = tqdm(
-            total=cfg.frames,
-            initial=min(self.frames, cfg.frames),
-            unit_scale=True,
-            desc=f"{cfg.backbone} frames",
-            disable=not self.progress,
-        )
+        obs, state = env.reset(episodes=draw()), None
+        self.segment = episodes
+        self._start_cadences()
+        bar = self._bar(cfg.frames, f"{cfg.backbone} frames", initial=min(self.frames, cfg.frames))
         self.policy.train()
-        done = self.frames >= cfg.frames or self.learner.updates >= cfg.total_updates
+        done = self._done()
         while not done:
             loss = torch.zeros(())
             for _ in range(cfg.tbptt):
@@ -328,103 +266,29 @@ class SequenceRun:
                 with torch.no_grad():
                     f = feature.detach()
                     own = dec.sample(f, generator=gen)[:, 0] if hasattr(dec, "sample") else dec(f)
-                twist = np.where(by_expert[:, None], teacher, (own * scale).double().numpy())
-                obs, info = env.step(twist)
-                success = (info["te"] < SUCCESS_TE) & (info["re"] < SUCCESS_RE)
-                restart = info["done"] | success
+                twist = episodes.drive(teacher, (own * scale).double().numpy())
+                obs, _, restart = episodes.step(twist)
                 if restart.any():
-                    self.episodes += int(restart.sum())
-                    self.successes += int(success.sum())
-                    obs = env.reset(mask=restart)
                     state = enc.reset_state(state, torch.from_numpy(restart))
-                    by_expert[restart] = rng.random(int(restart.sum())) < cfg.expert_fraction
             self.losses.append(self.learner.step(loss))
             state = state.detach()
             self.frames += cfg.frames_per_update
             bar.update(cfg.frames_per_update)
-            done = self.frames >= cfg.frames or self.learner.updates >= cfg.total_updates
-            if self.frames >= next_log or done:
-                evaluate_now = self.frames >= next_eval or done
-                row = self._row(evaluate_now)
-                bar.set_postfix(
-                    {
-                        k: round(v, 3)
-                        for k, v in row.items()
-                        if k == "loss" or k.startswith("val_sr_")
-                    }
-                )
-                next_log = next_boundary(self.frames, cfg.log_every)
-                if evaluate_now:
-                    next_eval = next_boundary(self.frames, cfg.eval_every)
-            if self.frames >= next_ckpt and not done:
+            done = self._done()
+            self._maybe_log(bar, done)
+            if self._checkpoint_due and not done:
                 break
+        self._end_segment()
         bar.close()
         return done
 
-    # ---- logging, validation, checkpoints ------------------------------------------------------
     def validate(self) -> dict:
         """SR (TE < 1 cm, RE < 1 deg) of the EMA policy per training set, on `eval_seed`."""
-        from diffhead.bench import evaluate
-
         out = {}
-        for s in self.cfg.sampling:
-            report = evaluate(
-                self.learner.published(),
-                s,
-                trials=self.cfg.eval_trials,
-                seed=self.cfg.eval_seed,
-                progress=False,
-            )
+        for s, report in self._evaluate_sets().items():
             out[f"val_sr_{s}"] = report.sr
             out[f"val_te_mean_all_{s}"] = report.te_mean_all
         return out
-
-    def _row(self, evaluate_now: bool) -> dict:
-        """Append a log row (loss averaged since the last row) and rewrite the log files."""
-        elapsed = time.perf_counter() - self.started
-        row = {
-            "frames": self.frames,
-            "updates": self.learner.updates,
-            "loss": float(np.mean(self.losses)) if self.losses else math.nan,
-            "lr": self.learner.lr_at(self.learner.updates),
-            "frames_per_s": self.frames / max(elapsed, 1e-9),
-            "elapsed_s": elapsed,
-            "train_episode_success": self.successes / max(self.episodes, 1),
-        }
-        if evaluate_now:
-            row.update(self.validate())
-        self.rows.append(row)
-        self.losses = []
-        self.folder.write_log(self.cfg.to_dict(), self.rows)
-        return row
-
-    def _save_resume(self) -> None:
-        """Commit a checkpoint: learner, counters, rows and the pending losses."""
-        state = {
-            "frames": self.frames,
-            "rows": self.rows,
-            "losses": self.losses,
-            "episodes": self.episodes,
-            "successes": self.successes,
-            "elapsed_s": time.perf_counter() - self.started,
-        }
-        self.folder.commit(self.learner, self.cfg.to_dict(), state)
-
-    def _resume(self) -> int | None:
-        """Restore the last committed checkpoint; returns its frame count (None: fresh run)."""
-        state = self.folder.load(self.learner, self.cfg.to_dict())
-        if state is None:
-            return None
-        self.frames, self.rows = int(state["frames"]), list(state["rows"])
-        self.losses = [float(x) for x in state["losses"]]
-        self.episodes, self.successes = int(state["episodes"]), int(state["successes"])
-        self.started -= float(state["elapsed_s"])
-        return self.frames
-
-    def finish(self) -> ServoPolicy:
-        """Commit the final state, then publish the policy (in that order: see runlog)."""
-        self._save_resume()
-        return self.folder.publish(self.learner, self.cfg.to_dict(), self.rows)
 
 
 def train_sequence(cfg: SequenceConfig, out: str | Path, *, progress: bool = True) -> ServoPolicy:
