@@ -37,15 +37,16 @@ PRESETS.update(
             head="regression", with_pose=True, init="regression-pose-exact"
         ),
         "diffusionvs-abc": NOISE_AWARE.replace(
-            sampling="ABC", frames=600_000, init="diffusionvs-exact"
+            sampling="ABC", frames=1_000_000, init="diffusionvs-exact"
         ),
         "regression-abc": NOISE_AWARE.replace(
-            head="regression", sampling="ABC", frames=600_000, init="regression-exact"
+            head="regression", sampling="ABC", frames=1_000_000, init="regression-exact"
         ),
     }
 )
 """The `-abc` pair is stage 2 on Sets A, B and C mixed (a third of the envs each), for Sets B
-and C, which Set-A training does not carry over to."""
+and C, which Set-A training does not carry over to; 1M frames, since its validation success was
+still rising at the end of a 600k-frame run."""
 
 
 def preset(name: str) -> TrainConfig:
