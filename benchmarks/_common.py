@@ -1,8 +1,10 @@
-"""Helpers shared by the benchmark scripts: JSON output next to the config that produced it."""
+"""Helpers shared by the benchmark scripts: JSON output next to the config that produced it, and
+the path of the official CNS weights."""
 
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import time
@@ -11,7 +13,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-RESULTS = Path(__file__).resolve().parent / "results"
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+CNS_WEIGHTS = Path(
+    os.environ.get("DIFFHEAD_CNS_WEIGHTS", ROOT.parent / "shared" / "cns" / "cns_state_dict.pth")
+)
+"""The official CNS release weights (`cns_state_dict.pth`, see ../shared/cns/README.md), the
+default `--weights` of cns_oracle.py and cns_sr.py; DIFFHEAD_CNS_WEIGHTS overrides it, as for
+the tests (tests/conftest.py)."""
 
 
 def write_result(

@@ -53,7 +53,6 @@ from diffhead.sim.camera import Camera
 from diffhead.sim.sampling import SAMPLING_SETS
 
 ROOT = Path(__file__).resolve().parents[1]
-CNS_WEIGHTS = ROOT.parent / "shared/cns/cns_state_dict.pth"
 RESULTS = ROOT / "benchmarks/results/cns_oracle.json"
 SCENE, GOAL, START = CNS_POINT_ENV["scene"], CNS_POINT_ENV["goal"], CNS_POINT_ENV["start"]
 DT = CNS_POINT_ENV["control"]["dt_s"]
@@ -325,7 +324,7 @@ def run_board_cns_poses(net: GraphVS, states: int, steps: int, seed: int):
 
 def main() -> None:
     # here, not at the top: tests load this module by path, without benchmarks/ on sys.path
-    from _common import write_result
+    from _common import CNS_WEIGHTS, write_result
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", type=Path, default=CNS_WEIGHTS)

@@ -16,15 +16,12 @@ import time
 from pathlib import Path
 
 import torch
-from _common import RESULTS, write_result
+from _common import CNS_WEIGHTS, RESULTS, write_result
 
 from diffhead.adapters import graphvs_policy
 from diffhead.backbones.graphvs import GraphVS
 from diffhead.bench import evaluate
 from diffhead.sim import BOARD_PRESETS
-
-ROOT = Path(__file__).resolve().parents[1]
-CNS_WEIGHTS = ROOT.parent / "shared/cns/cns_state_dict.pth"
 
 
 def main() -> None:

@@ -10,13 +10,7 @@ import json
 import time
 from pathlib import Path
 
-# The paper's Table I (SR %, TE cm, RE deg; success TE < 5 cm and RE < 3 deg).
-PAPER_TABLE_I = {
-    "diffusionvs": {"sr": 100, "te_cm": 0.54, "re_deg": 0.53},
-    "regression": {"sr": 31, "te_cm": 1.81, "re_deg": 1.83},
-    "diffusionvs-pose": {"sr": 97, "te_cm": 0.79, "re_deg": 0.86},
-    "regression-pose": {"sr": 67, "te_cm": 1.51, "re_deg": 1.50},
-}
+from diffhead.bench.paper import TABLE_I
 
 
 def table_rows(reports: dict) -> list[str]:
@@ -27,7 +21,7 @@ def table_rows(reports: dict) -> list[str]:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in reports.items():
-        p = PAPER_TABLE_I.get(name, {})
+        p = TABLE_I.get(name, {})
         rows.append(
             f"| {name} | {100 * r.sr:.0f} % | {100 * r.sr_paper:.0f} % "
             f"| {100 * r.te_mean:.3f} | {r.re_mean:.3f} | {r.feature_losses} "
@@ -65,7 +59,7 @@ def run_demo(out: str | Path = "demo_out", *, trials: int = 100, rendered: int =
     summary = {
         "analytic": {k: r.summary() for k, r in reports.items()},
         "rendered": rendered_report.summary(),
-        "paper_table_i": PAPER_TABLE_I,
+        "paper_table_i": TABLE_I,
         "seconds": time.perf_counter() - started,
     }
     (out / "demo.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -24,7 +24,7 @@ torch.set_num_threads(1)
 # HYPOTHESIS_PROFILE=nightly for at least 2000 generated cases per property.
 try:
     from hypothesis import settings
-except ImportError:  # the fuzz tests skip themselves without it
+except ImportError:  # the property tests skip themselves without it
     pass
 else:
     settings.register_profile("ci", max_examples=30, deadline=None, print_blob=True)

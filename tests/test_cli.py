@@ -1,12 +1,16 @@
-"""The command line: each training verb reads every flag it offers (none is silently ignored),
-the deprecated spellings still work and say so, and results go where the user says
-(defaults under the current directory, never into benchmarks/)."""
+"""The command line: each training verb reads every flag it offers (none is silently ignored)
+and refuses the ones its backbone would ignore, its choices are the registered ones, the
+deprecated spellings still work and say so, library errors and bad input exit 2 with one
+line (for any list of train's words), --threads holds before or after the verb, and results go
+where the user says (defaults under the current directory, never into benchmarks/)."""
 
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
+import torch
 
 from diffhead.adapters import ServoPolicy
 from diffhead.cli import build_parser, main
@@ -14,9 +18,8 @@ from diffhead.train import TrainConfig
 from diffhead.train.sequence import SequenceConfig
 
 
-@pytest.fixture
-def trainers(monkeypatch):
-    """Both trainers replaced by a recorder of the configs the CLI builds (no training)."""
+def _record_trainers(mp: pytest.MonkeyPatch) -> list:
+    """Replace both trainers with a recorder: the configs the CLI builds, in order, no training."""
     import diffhead.train
     import diffhead.train.sequence
 
@@ -26,9 +29,15 @@ def trainers(monkeypatch):
         seen.append(cfg)
         return ServoPolicy.load("regression")
 
-    monkeypatch.setattr(diffhead.train, "train", fake)
-    monkeypatch.setattr(diffhead.train.sequence, "train_sequence", fake)
+    mp.setattr(diffhead.train, "train", fake)
+    mp.setattr(diffhead.train.sequence, "train_sequence", fake)
     return seen
+
+
+@pytest.fixture
+def trainers(monkeypatch):
+    """Both trainers replaced by a recorder of the configs the CLI builds (no training)."""
+    return _record_trainers(monkeypatch)
 
 
 # flag words -> the config fields they set (every flag a training verb offers is here)
@@ -125,3 +134,233 @@ def test_eval_and_compare_write_under_the_current_directory_or_where_told(
 def test_compare_help_offers_no_backbone_choice():
     sub = next(a for a in build_parser()._actions if a.dest == "verb").choices["compare"]
     assert "--backbone" not in sub.format_help()
+
+
+def test_the_cli_offers_what_is_registered(capsys):
+    for flag, names in (
+        ("--backbone", "corners graphvs graphdiffvs"),
+        ("--head", "diffusion regression"),
+    ):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["train", flag, "nope", "--out", "x"])
+        assert re.sub("[',]", "", capsys.readouterr().err).endswith(f"(choose from {names})\n")
+
+
+# ---------------------------------------------------------------- errors, threads, refused flags
+
+
+def test_cli_library_errors_print_one_line_and_exit_2(capsys, tmp_path):
+    with pytest.raises(SystemExit) as err:
+        main(["eval", "--checkpoint", str(tmp_path / "nothing")])
+    assert err.value.code == 2
+    out = capsys.readouterr().err
+    assert out.startswith("diffhead: error: no checkpoint at") and "Traceback" not in out
+    with pytest.raises(SystemExit) as err:
+        main(["train", "--out", str(tmp_path / "run"), "--frames", "100", "--quiet"])
+    assert err.value.code == 2
+    assert "diffhead: error: warmup_frames must be in [0, frames)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv", [["--threads", "0", "demo"], ["demo", "--threads", "0"], ["demo", "--threads", "two"]]
+)
+def test_cli_threads_must_be_a_positive_int_before_or_after_the_verb(capsys, argv):
+    with pytest.raises(SystemExit) as err:
+        main(argv)
+    assert err.value.code == 2
+    assert "argument --threads: must be an int >= 1" in capsys.readouterr().err
+
+
+def test_cli_threads_after_the_verb_and_checkpoint_every_reach_the_run(monkeypatch, tmp_path):
+    import diffhead.train
+
+    seen = {}
+
+    def fake_train(cfg, out, *, progress):
+        seen["cfg"], seen["threads"] = cfg, torch.get_num_threads()
+        return ServoPolicy.load("regression")
+
+    monkeypatch.setattr(diffhead.train, "train", fake_train)
+    before = torch.get_num_threads()
+    try:
+        main(
+            [
+                "train",
+                "--out",
+                str(tmp_path),
+                "--checkpoint-every",
+                "1234",
+                "--threads",
+                "2",
+                "--quiet",
+            ]
+        )
+    finally:
+        torch.set_num_threads(before)
+    assert seen["cfg"].checkpoint_every == 1234 and seen["threads"] == 2
+    assert json.dumps(seen["cfg"].to_dict())
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["--backbone", "graphvs", "--head", "regression"],
+            "--head does not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--with-pose"],
+            "--with-pose does not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphdiffvs", "--static"],
+            "--static does not apply to --backbone graphdiffvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--observation", "exact"],
+            "--observation does not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--preset", "regression"],
+            "--preset does not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--objective", "ddpm", "--n-obs", "2"],
+            "--objective --n-obs do not apply to --backbone graphvs",
+        ),
+        (
+            ["--backbone", "graphvs", "--warmup-frames", "10"],
+            "--warmup-frames does not apply to --backbone graphvs",
+        ),
+        (["--init-weights", "cns.pth"], "--init-weights does not apply to --backbone corners"),
+        (
+            ["--backbone", "corners", "--teacher", "hybrid"],
+            "--teacher does not apply to --backbone corners",
+        ),
+        (["--num-envs", "8"], "--num-envs does not apply to --backbone corners"),
+        (["--backbone", "graphvs", "--init", "cns"], "--init needs --init-weights"),
+        (["--epochs", "3"], "--epochs applies to --static runs only"),
+        (["--static", "--warmup-frames", "10"], "--warmup-frames does not apply to --static runs"),
+        (
+            ["--head", "regression", "--objective", "ddpm"],
+            "--objective does not apply to a regression head",
+        ),
+        (
+            ["--preset", "regression", "--objective", "ddpm"],
+            "--objective does not apply to a regression head",
+        ),
+    ],
+)
+def test_cli_train_refuses_flags_that_the_backbone_or_verb_would_ignore(
+    capsys, tmp_path, trainers, argv, message
+):
+    with pytest.raises(SystemExit) as err:
+        main(["train", *argv, "--out", str(tmp_path), "--quiet"])
+    assert err.value.code == 2 and not trainers
+    out = capsys.readouterr().err
+    assert out.startswith(f"diffhead: error: {message}") and out.count("\n") == 1, out
+
+
+def test_cli_train_frames_below_the_default_warm_up_names_the_flag_that_sets_it(
+    capsys, tmp_path, trainers
+):
+    with pytest.raises(SystemExit) as err:
+        main(["train", "--frames", "5000", "--out", str(tmp_path), "--quiet"])
+    assert err.value.code == 2 and not trainers
+    out = capsys.readouterr().err
+    assert out.startswith("diffhead: error: warmup_frames must be in [0, frames)")
+    assert "--warmup-frames" in out
+    main(
+        ["train", "--frames", "5000", "--warmup-frames", "1000", "--out", str(tmp_path), "--quiet"]
+    )
+    main(["train", "--backbone", "graphvs", "--init-weights", "w.pth", "--out", str(tmp_path)])
+    online, sequence = trainers
+    assert (online.frames, online.warmup_frames) == (5000, 1000)
+    assert (sequence.init, sequence.init_weights) == ("cns-encoder", "w.pth")
+
+
+def test_cli_calibrate_detector_honours_threads(monkeypatch, capsys, tmp_path):
+    import diffhead.sim.calibrate
+
+    seen = {}
+
+    def fake_measure(*args, **kwargs):
+        seen["threads"] = torch.get_num_threads()
+        raise ValueError("stopped here")
+
+    monkeypatch.setattr(diffhead.sim.calibrate, "measure_detector", fake_measure)
+    before = torch.get_num_threads()
+    target = 1 if before != 1 else 2
+    try:
+        with pytest.raises(SystemExit):
+            main(
+                ["calibrate-detector", "--out", str(tmp_path / "m.json"), "--threads", str(target)]
+            )
+    finally:
+        torch.set_num_threads(before)
+    assert seen["threads"] == target
+    assert "diffhead: error: stopped here" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- any list of words
+
+CLI_WORDS = [
+    "train",
+    "--frames",
+    "--epochs",
+    "--seed",
+    "--set",
+    "--head",
+    "--objective",
+    "--static",
+    "--with-pose",
+    "--checkpoint-every",
+    "--threads",
+    "--backbone",
+    "--num-envs",
+    "--preset",
+    "--quiet",
+    "0",
+    "1",
+    "-1",
+    "2.5",
+    "1e9",
+    "nan",
+    "100000",
+    "A",
+    "D",
+    "flow",
+    "ddpm",
+    "regression",
+    "graphvs",
+    "graphdiffvs",
+    "corners",
+    "diffusionvs",
+    "x",
+]
+"""What the property below draws train's arguments from: its flags, and values valid for some
+flags, for none, or of the wrong type."""
+
+
+def test_cli_train_with_any_arguments_runs_or_exits_2_with_one_error_line(tmp_path_factory):
+    """A property (hypothesis, the `dev` extra; the number of cases comes from the profile in
+    tests/conftest.py): up to 8 of CLI_WORDS after `train` either reach a trainer or exit 2."""
+    hypothesis = pytest.importorskip("hypothesis")
+    from hypothesis import strategies as st
+
+    @hypothesis.given(argv=st.lists(st.sampled_from(CLI_WORDS), max_size=8))
+    def check(argv):
+        out = tmp_path_factory.mktemp("cli")
+        before = torch.get_num_threads()
+        with pytest.MonkeyPatch.context() as mp:
+            seen = _record_trainers(mp)  # the config is what is fuzzed, not a whole run
+            try:
+                code = main(["train", *argv, "--out", str(out)])
+            except SystemExit as exit_:
+                code = exit_.code
+            finally:
+                torch.set_num_threads(before)
+        assert code in (0, 2)
+        assert (code == 0) == bool(seen)
+
+    check()

@@ -1,5 +1,6 @@
 """Property-based fuzzing of public entries: configs, the camera, the board, ServoObs and
-`ServoPolicy.act`, checkpoint loading from mutated files, and CLI argument lists.
+`ServoPolicy.act`, and checkpoint loading from mutated files. (The property on CLI argument
+lists is in test_cli.py.)
 
 Each property: the entry either works (and what it returns is finite and round-trips) or
 raises one of its documented exception types with a message that names the argument. The
@@ -226,69 +227,3 @@ def _check_mutated(folder: Path, saved: dict, which: str, data: bytes) -> None:
             return
     assert all(torch.isfinite(v).all() for v in tensors.values() if v.is_floating_point())
     assert dataclasses.is_dataclass(policy.decoder.head.config)
-
-
-CLI_WORDS = st.sampled_from(
-    [
-        "train",
-        "--frames",
-        "--epochs",
-        "--seed",
-        "--set",
-        "--head",
-        "--objective",
-        "--static",
-        "--with-pose",
-        "--checkpoint-every",
-        "--threads",
-        "--backbone",
-        "--num-envs",
-        "--preset",
-        "--quiet",
-        "0",
-        "1",
-        "-1",
-        "2.5",
-        "1e9",
-        "nan",
-        "100000",
-        "A",
-        "D",
-        "flow",
-        "ddpm",
-        "regression",
-        "graphvs",
-        "graphdiffvs",
-        "corners",
-        "diffusionvs",
-        "x",
-    ]
-)
-
-
-@settings(suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(argv=st.lists(CLI_WORDS, max_size=8))
-def test_cli_train_with_any_arguments_runs_or_exits_2_with_one_error_line(argv, tmp_path_factory):
-    import diffhead.train
-    import diffhead.train.sequence
-    from diffhead.cli import main
-
-    out = tmp_path_factory.mktemp("cli")
-    seen = []
-
-    def fake(cfg, folder, *, progress):  # the config is what is fuzzed, not a whole run
-        seen.append(cfg)
-        return ServoPolicy.load("regression")
-
-    before = torch.get_num_threads()
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(diffhead.train, "train", fake)
-        mp.setattr(diffhead.train.sequence, "train_sequence", fake)
-        try:
-            code = main(["train", *argv, "--out", str(out)])
-        except SystemExit as exit_:
-            code = exit_.code
-        finally:
-            torch.set_num_threads(before)
-    assert code in (0, 2)
-    assert (code == 0) == bool(seen)

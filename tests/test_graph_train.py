@@ -4,7 +4,6 @@ recurrent memory inside ServoPolicy.act, GraphDiffVS learning, resume, and Table
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +17,8 @@ from diffhead.adapters import (
     obs_to_tensors,
 )
 from diffhead.backbones.graphvs import GraphVS, GraphVSDecoder
-from diffhead.bench.compare import PAPER_TABLE3, compare, format_table
+from diffhead.bench.compare import compare, format_table
+from diffhead.bench.paper import TABLE_III
 from diffhead.control import PBVS, Expert, pbvs_pose
 from diffhead.sim import BOARD_PRESETS, ServoEnv
 from diffhead.train.sequence import (
@@ -30,7 +30,6 @@ from diffhead.train.sequence import (
 )
 
 BOARD = BOARD_PRESETS["grid2x2"].to_dict()
-CNS_WEIGHTS = Path(__file__).resolve().parents[1].parent / "shared/cns/cns_state_dict.pth"
 
 
 def _tiny(kind: str) -> torch.nn.Module:
@@ -38,12 +37,8 @@ def _tiny(kind: str) -> torch.nn.Module:
     return GraphVS(hidden=16) if kind == "graphvs" else graphdiffvs(16, width=16, depth=1)
 
 
-def _obs(b: int = 4, seed: int = 3):
-    return ServoEnv(b, "A", board="grid2x2", seed=seed).reset()
-
-
 @pytest.mark.parametrize("kind", ["graphvs", "graphdiffvs"])
-def test_graph_policy_save_load_round_trip(tmp_path, kind):
+def test_graph_policy_save_load_round_trip(tmp_path, servo_obs, kind):
     policy = graphvs_policy(_tiny(kind), board=BOARD, seed=5)
     assert policy.n_act == 1 and policy.horizon == 1 and policy.board == BOARD
     policy.save(tmp_path / "p")
@@ -52,7 +47,7 @@ def test_graph_policy_save_load_round_trip(tmp_path, kind):
     assert type(loaded.decoder) is type(policy.decoder)
     for k, v in policy.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
-    obs = _obs()
+    obs = servo_obs(4, n_points=16, seed=3)
     policy.eval().reset()
     assert np.array_equal(loaded.act(obs), policy.act(obs))  # same weights, same seeded noise
 
@@ -62,9 +57,9 @@ def test_graph_decoder_config_rejects_another_type():
         GraphVSDecoder.from_config({"type": "diffusion", "hidden": 16, "norm_weight": 0.1})
 
 
-def test_act_with_a_missing_point_carries_and_resets_the_memory():
+def test_act_with_a_missing_point_carries_and_resets_the_memory(servo_obs):
     policy = graphvs_policy(_tiny("graphvs"), board=BOARD).eval()
-    obs = _obs()
+    obs = servo_obs(4, n_points=16, seed=3)
     obs.valid[0, 3] = False  # one corner of env 0 not seen
     obs.current[0, :, 3] = 0.0
     obs.valid[1] = False  # env 1 sees nothing: it cannot act
@@ -79,10 +74,10 @@ def test_act_with_a_missing_point_carries_and_resets_the_memory():
     assert not np.allclose(third[2:], first[2:])
 
 
-def test_a_few_graphdiffvs_steps_lower_its_loss_on_the_teacher():
+def test_a_few_graphdiffvs_steps_lower_its_loss_on_the_teacher(servo_obs):
     net = _tiny("graphdiffvs")
     assert isinstance(net.decoder, DiffusionDecoder)
-    obs = ServoEnv(32, "A", board="grid2x2", seed=4).reset()
+    obs = servo_obs(32, n_points=16, seed=4)
     x = obs_to_tensors(obs)
     target = torch.as_tensor(pbvs_pose(obs.pose, 1.0)).float() / net.encoder.twist_scale(x)
 
@@ -188,12 +183,11 @@ def test_a_budget_that_does_not_divide_ends_with_a_validated_row(tmp_path):
     assert last["frames"] == 18 and "val_sr_A" in last
 
 
-@pytest.mark.skipif(not CNS_WEIGHTS.exists(), reason=f"{CNS_WEIGHTS} absent")
-def test_cns_inits_share_the_encoder_and_differ_only_in_the_decoder():
-    cns = GraphVS.from_cns_state_dict(CNS_WEIGHTS).state_dict()
+def test_cns_inits_share_the_encoder_and_differ_only_in_the_decoder(cns_weights):
+    cns = GraphVS.from_cns_state_dict(cns_weights).state_dict()
 
     def net(backbone: str, init: str) -> dict:
-        cfg = SequenceConfig(backbone=backbone, init=init, init_weights=str(CNS_WEIGHTS))
+        cfg = SequenceConfig(backbone=backbone, init=init, init_weights=str(cns_weights))
         return build_graph_net(cfg).state_dict()
 
     for backbone in ("graphvs", "graphdiffvs"):
@@ -207,8 +201,8 @@ def test_cns_inits_share_the_encoder_and_differ_only_in_the_decoder():
     assert all(torch.equal(fresh[k], v) for k, v in net("graphvs", "cns-encoder").items())
 
 
-def test_teachers_are_the_pbvs_and_hybrid_laws_on_the_true_state():
-    obs = _obs(8)
+def test_teachers_are_the_pbvs_and_hybrid_laws_on_the_true_state(servo_obs):
+    obs = servo_obs(8, n_points=16, seed=3)
     np.testing.assert_array_equal(teacher_twist(obs, "pbvs", 1.0), pbvs_pose(obs.pose, 1.0))
     np.testing.assert_array_equal(teacher_twist(obs, "hybrid", 1.0), Expert(gain=1.0).act(obs))
     with pytest.raises(ValueError, match="valid: pbvs, hybrid"):
@@ -235,7 +229,7 @@ def test_compare_prints_table3_beside_the_paper():
         ("graphvs", "A"),
         ("graphdiffvs", "A"),
     ]
-    assert result["rows"][0]["paper"] == PAPER_TABLE3["graphvs"]["A"]
+    assert result["rows"][0]["paper"] == TABLE_III["graphvs"]["A"]
     assert result["rows"][0]["smoothness"] >= 0
     result["rows"][1].update(sr=0.0, te_cm=None, re_deg=None)  # a method with no success
     text = format_table(result)

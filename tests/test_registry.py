@@ -1,8 +1,7 @@
 """The extension registries: every registered encoder x decoder builds, acts and round-trips
-bit-exactly; the trainers' and the CLI's choices come from the registries; a backbone module
-imports no adapter."""
+bit-exactly; the trainers' choices come from the registries (the CLI's: test_cli.py); a backbone
+module imports no adapter."""
 
-import re
 import subprocess
 import sys
 
@@ -52,17 +51,10 @@ def test_an_unknown_type_names_the_registered_ones():
         register_encoder("corners")(type("Other", (), {}))
 
 
-def test_the_trainers_and_the_cli_offer_what_is_registered(capsys):
+def test_the_trainers_offer_what_is_registered():
     assert ENCODERS.backbones("online") == ("corners",)
     assert ENCODERS.backbones("sequence") == ("graphvs", "graphdiffvs")
     assert DECODERS.names("online") == ("diffusion", "regression")
-    for flag, names in (
-        ("--backbone", "corners graphvs graphdiffvs"),
-        ("--head", "diffusion regression"),
-    ):
-        with pytest.raises(SystemExit):
-            build_parser().parse_args(["train", flag, "nope", "--out", "x"])
-        assert re.sub("[',]", "", capsys.readouterr().err).endswith(f"(choose from {names})\n")
     with pytest.raises(ValueError, match="valid: corners"):
         TrainConfig(backbone="graphvs")
     with pytest.raises(ValueError, match="valid: graphvs, graphdiffvs"):

@@ -1,10 +1,13 @@
-"""Training: the replay buffer, the collector's labels, the learner, configs and presets, and
-online / static runs that improve the policy, log, and resume after a kill."""
+"""Training: the replay buffer, the collector's labels, the learner, configs and presets (bad
+values refused naming the field), divergence reported before it reaches the weights, online /
+static runs that improve the policy, log, and resume after a kill, and run folders (locked,
+checkpoints checked)."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +28,7 @@ from diffhead.train import (
     transition_specs,
 )
 from diffhead.train.presets import PRESETS, preset
+from diffhead.train.runlog import RunFolder, RunFolderLocked
 from diffhead.train.sequence import SequenceConfig
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "diffhead" / "checkpoints"
@@ -204,6 +208,34 @@ def test_learner_schedule_and_ema():
     assert learner.published() is learner.ema
 
 
+class _NanPolicy(torch.nn.Module):
+    """A policy whose loss is nan."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.ones(1))
+
+    def loss(self, batch) -> torch.Tensor:
+        return self.w.sum() * math.nan
+
+
+def test_a_diverged_loss_is_reported_as_divergence_before_it_reaches_the_weights():
+    learner = Learner(_NanPolicy(), ema_decay=None)
+    with pytest.raises(FloatingPointError, match="training diverged: the loss is nan"):
+        learner.update({})
+    assert learner.updates == 0 and torch.equal(learner.policy.w.detach(), torch.ones(1))
+
+
+def test_a_collector_given_diverged_weights_says_so():
+    policy = build_policy(TrainConfig(width=16, depth=1, horizon=2))
+    collector = Collector(ServoEnv(2, "A"), policy, horizon=2)
+    weights = {k: v.clone() for k, v in policy.state_dict().items()}
+    name = next(k for k, v in weights.items() if v.is_floating_point())
+    weights[name].view(-1)[0] = math.nan
+    with pytest.raises(FloatingPointError, match=f"training diverged: .*{name}"):
+        collector.load_weights(weights)
+
+
 # ---------------------------------------------------------------- TrainConfig and presets
 
 
@@ -243,6 +275,45 @@ def test_train_config_errors_name_the_valid_choices(changes, match):
 def test_every_training_config_checks_the_shared_fields_alike(config, changes, match):
     with pytest.raises(ValueError, match=match):
         config(**changes)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"lr": math.nan}, "lr must be a finite number, got nan"),
+        ({"lr": math.inf}, "lr must be a finite number"),
+        ({"weight_decay": -1e-3}, "weight_decay must be >= 0"),
+        ({"steps": 0}, "steps must be None or an int >= 1"),
+        ({"depth": -1}, "depth must be >= 0"),
+        ({"warmup_frames": 100.5}, "warmup_frames must be an int, got 100.5"),
+        ({"frames": 1e6}, "frames must be an int, got 1000000.0"),
+        ({"with_pose": 1}, "with_pose must be a bool"),
+        ({"seed": -1}, "seed must be >= 0"),
+        ({"ema_decay": math.nan}, "ema_decay must be a finite number"),
+    ],
+)
+def test_train_config_refuses_non_finite_negative_and_fractional_values(changes, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**changes)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"lr": math.nan}, "lr must be a finite number"),
+        ({"weight_decay": -1.0}, "weight_decay must be >= 0"),
+        ({"steps": 0}, "steps must be None or an int >= 1"),
+        ({"depth": -1}, "depth must be >= 0"),
+        ({"warmup": 2.5}, "warmup must be an int"),
+        ({"grad_clip": 0.0}, "grad_clip must be > 0"),
+        ({"gain": math.inf}, "gain must be a finite number"),
+        ({"ema_decay": 1.0}, r"ema_decay must be in \[0, 1\)"),
+        ({"sampling": "AB"}, "sampling must be a tuple of str"),
+    ],
+)
+def test_sequence_config_refuses_non_finite_negative_and_fractional_values(changes, match):
+    with pytest.raises(ValueError, match=match):
+        SequenceConfig(**changes)
 
 
 def test_train_config_rejects_an_unknown_sampling_set():
@@ -419,7 +490,83 @@ def test_resume_continues_the_step_count_and_gives_the_same_next_batch(tmp_path)
     assert (again.frames, again.learner.updates) == (1024, TINY_RESUME.total_updates)
 
 
-def test_static_run_collects_once_then_trains_epochs_and_resumes_without_recollecting(tmp_path):
+TINY_FOLDER = TrainConfig(  # a log row every 32 frames, a resume checkpoint every 48
+    frames=96,
+    num_envs=8,
+    frames_per_update=8,
+    warmup_frames=32,
+    width=16,
+    depth=1,
+    horizon=2,
+    batch_size=16,
+    ema_decay=0.9,
+    eval_every=10**9,
+    eval_trials=1,
+    log_every=32,
+    checkpoint_every=48,
+)
+
+
+def _killed_run(out) -> None:
+    with pytest.raises(Killed):
+        KilledAfterFirstCheckpoint(TINY_FOLDER, out, progress=False).train()
+
+
+def test_log_rows_keep_their_cadence_across_a_resume(tmp_path):
+    _killed_run(tmp_path)  # dies at 48 frames, between the rows at 32 and 64
+    run = Run(TINY_FOLDER, tmp_path, progress=False)
+    assert run.frames == 48
+    run.train()
+    assert [r["frames"] for r in run.rows] == [32, 64, 96]
+
+
+def test_a_run_folder_is_locked_against_a_second_writer(tmp_path):
+    first = RunFolder(tmp_path)
+    with pytest.raises(RunFolderLocked, match="in use by another training process"):
+        Run(TINY_FOLDER, tmp_path, progress=False)
+    first.close()
+    Run(TINY_FOLDER, tmp_path, progress=False).close()
+
+
+def test_a_rerun_that_finds_no_resume_state_says_so(tmp_path):
+    (tmp_path / "log.json").write_text("{}")
+    with pytest.warns(UserWarning, match="no resume state .*starting from frame 0"):
+        Run(TINY_FOLDER, tmp_path, progress=False).close()
+
+
+def _checkpoint(out):
+    return out / "resume" / (out / "resume" / "CURRENT").read_text().strip()
+
+
+@pytest.mark.parametrize(
+    ("damage", "match"),
+    [
+        (lambda d: (d / "buffer.npz").unlink(), r"buffer.npz is missing \(listed in"),
+        (lambda d: (d / "learner.json").unlink(), r"learner.json is missing \(listed in"),
+        (
+            lambda d: (d / "buffer.npz").write_bytes((d / "buffer.npz").read_bytes()[:100]),
+            "buffer.npz is truncated or altered",
+        ),
+        (lambda d: (d / "MANIFEST.json").write_text("{"), "MANIFEST.json: not a"),
+        (lambda d: (d.parent / "CURRENT").write_text("elsewhere"), "names 'elsewhere'"),
+    ],
+)
+def test_a_damaged_resume_checkpoint_is_refused_naming_the_file(tmp_path, damage, match):
+    _killed_run(tmp_path)
+    damage(_checkpoint(tmp_path))
+    with pytest.raises(ValueError, match=match):
+        Run(TINY_FOLDER, tmp_path, progress=False)
+    RunFolder(tmp_path).close()  # the failed attempt released the lock
+
+
+def test_the_default_checkpoint_cadence_bounds_the_lost_work():
+    assert TrainConfig().checkpoint_every <= 50_000
+    assert SequenceConfig().checkpoint_every <= 20_000
+
+
+def test_static_run_collects_once_then_trains_epochs_and_resumes_without_recollecting(
+    tmp_path, servo_obs
+):
     cfg = TrainConfig(
         static=True,
         frames=256,
@@ -446,7 +593,7 @@ def test_static_run_collects_once_then_trains_epochs_and_resumes_without_recolle
     losses = [r["loss"] for r in run.rows]
     assert len(losses) == 2 and all(np.isfinite(losses))  # one log row per epoch
     loaded = ServoPolicy.load(tmp_path / "policy")
-    obs = ServoEnv(3, "A", seed=4).reset()
+    obs = servo_obs(3, seed=4)
     policy.reset()
     np.testing.assert_array_equal(loaded.act(obs), policy.act(obs))
 

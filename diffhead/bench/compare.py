@@ -12,8 +12,6 @@ from __future__ import annotations
 from diffhead.bench.evaluate import Policy, evaluate
 from diffhead.bench.paper import TABLE_III
 
-PAPER_TABLE3 = TABLE_III  # the name `tests/test_graph_train.py` imports
-
 
 def compare(
     policies: dict[str, Policy],
