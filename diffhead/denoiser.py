@@ -11,12 +11,15 @@ The first Linear on [noisy action, cond] is stored as its two weight blocks (`in
 `inp_cond`): the same map as one Linear on the concatenation, but the cond part (and the time
 embedding of a fixed step grid) can be computed once per sampling call instead of once per step.
 The time embedding is added rather than concatenated for the same reason: a (1, width) row
-broadcasts over the batch at the cost of one add.
+broadcasts over the batch at the cost of one add. The sinusoidal features of a sampler's fixed
+grid depend on the grid alone, not on any weight, so `prepare_grid` computes them once per grid
+and only the embedding MLPs run per call.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -85,6 +88,13 @@ class Denoiser(nn.Module):
         self.time_mlp = _embedding_mlp(time_dim, width)
         self.step_mlp = _embedding_mlp(time_dim, width) if step_embedding else None
         self.body = ResNetBody(width, depth, action_dim)
+        # sinusoidal features of the samplers' fixed grids, by grid key (see `prepare_grid`);
+        # a plain dict outside the module tree, emptied when the module changes dtype or device
+        self.__dict__["_grid_features"] = {}
+
+    def _apply(self, fn, *args, **kwargs):
+        self._grid_features.clear()
+        return super()._apply(fn, *args, **kwargs)
 
     def forward(
         self, a: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, d: torch.Tensor | None = None
@@ -111,11 +121,56 @@ class Denoiser(nn.Module):
         temb = self._embed(t_grid, d_grid).unsqueeze(1)
         return self.inp_cond(cond), self.inp_action.weight.t(), temb.unbind(0)
 
+    def prepare_grid(
+        self,
+        cond: torch.Tensor,
+        key: tuple,
+        grids: Callable[[], tuple[torch.Tensor, torch.Tensor | None]],
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...]]:
+        """`prepare(cond, *grids())` for a fixed grid named by `key` (hashable; it must
+        determine the grids, their dtype and device): the sinusoidal features of the grid are
+        computed on the first call and reused, the embedding MLPs (weights) run every call, so
+        the result is the same, bit for bit, with fewer ops per sampling call.
+
+        Only plain eager calls keep features: under tracing, compiling or export (or with fake
+        inputs) this is `prepare` itself, so a traced graph holds the same ops as before and
+        no tracer's tensor is ever kept; under inference mode nothing is stored either (an
+        inference tensor could not be reused where autograd records)."""
+        if (
+            type(cond) is not torch.Tensor
+            or torch.jit.is_tracing()
+            or torch.compiler.is_compiling()
+        ):
+            return self.prepare(cond, *grids())
+        feats = self._grid_features.get(key)
+        if feats is None:
+            t_grid, d_grid = grids()
+            if (d_grid is None) != (self.step_mlp is None):
+                self._embed(t_grid, d_grid)  # raises the error that says what was expected
+            feats = (
+                self.time_mlp[0](t_grid),
+                None if d_grid is None else self.step_mlp[0](d_grid),
+            )
+            if not torch.is_inference_mode_enabled():
+                self._grid_features[key] = feats
+        emb = _mlp_tail(self.time_mlp, feats[0])
+        if feats[1] is not None:
+            emb = emb + _mlp_tail(self.step_mlp, feats[1])
+        return self.inp_cond(cond), self.inp_action.weight.t(), emb.unsqueeze(1).unbind(0)
+
     def step(
         self, a: torch.Tensor, cond_proj: torch.Tensor, w_a_t: torch.Tensor, temb: torch.Tensor
     ) -> torch.Tensor:
         """forward(a, t_i, cond) from the parts `prepare` returned (same result, fewer ops)."""
         return self.body(F.mish(torch.addmm(cond_proj, a, w_a_t)).add_(temb))
+
+
+def _mlp_tail(mlp: nn.Sequential, features: torch.Tensor) -> torch.Tensor:
+    """mlp (an `_embedding_mlp`) applied to its own sinusoidal features: Linear, Mish, Linear,
+    the same ops as the rest of the Sequential."""
+    first, last = mlp[1], mlp[3]
+    h = F.mish(F.linear(features, first.weight, first.bias))
+    return F.linear(h, last.weight, last.bias)
 
 
 def _embedding_mlp(time_dim: int, width: int) -> nn.Sequential:

@@ -1,7 +1,7 @@
 """Action heads: a condition vector (B, C) -> an action chunk (B, H, D) in [-1, 1].
 
-`DiffusionHead` (flow matching or DDPM) and `RegressionHead` (the paper's regression baseline)
-share one interface, so either can stand where a regression decoder stood:
+`DiffusionHead` (flow matching, shortcut or DDPM) and `RegressionHead` (the paper's regression
+baseline) share one interface, so either can stand where a regression decoder stood:
 
     loss(cond (B, C), action (B, H, D)) -> scalar      # training objective
     sample(cond (B, C), steps=None, generator=None) -> (B, H, D), clipped to [-1, 1]
@@ -11,11 +11,17 @@ Each head is described by a `HeadConfig` (stored as `head.config`, saved next to
 The samplers, their default steps and the steps they accept are one table,
 `diffhead.samplers.SAMPLERS`: flow 4 Euler steps; DDPM with the DDIM sampler (eta = 0, trailing
 spacing) in 10 steps, or `sampler="ddpm"`, the ancestral sampler over all K = 100 steps;
-shortcut (a flow head that is also told its step size) in 1, 2, 4, ... steps.
+shortcut (a flow head that is also told its step size) in 1, 2, 4, ... steps, 2 by default.
+
+A new head is a shortcut head unless told otherwise: it keeps the modes of a multimodal target
+at 1 and 2 sampling steps, where a plain flow head's few Euler steps point at the conditional
+mean (benchmarks/bimodal.py). Every shipped checkpoint stores its objective ("flow" or
+"ddpm") in its config and loads as it was trained.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -51,7 +57,12 @@ OBJECTIVES = ("flow", "ddpm", "shortcut", "regression")
 FLOW_OBJECTIVES = ("flow", "shortcut")  # the objectives that take a `prediction`
 FLOW_PREDICTIONS = ("data", "velocity")
 DDPM_PREDICTIONS = (None, "data")  # None: epsilon, the paper's (and the shipped checkpoint's)
-SHORTCUT_FRACTION = 0.25  # share of a shortcut batch trained on self-consistency
+SHORTCUT_FRACTION = 0.5  # share of a shortcut batch trained on self-consistency
+# relative frequency of the self-consistency levels j = 0 .. SHORTCUT_LEVELS-1 (one 2d step
+# for 2d = 1, 1/2, 1/4, ...): the few-step levels that the 2- and 4-step samplers stand on
+# get more of the batch (benchmarks/bimodal.py, validation seeds)
+SHORTCUT_LEVEL_WEIGHTS = (1.0, 3.0, 3.0, 2.0, 1.0, 1.0, 1.0)
+SHORTCUT_TARGET_DECAY = 0.99  # EMA decay of the denoiser that computes the shortcut targets
 CHECKPOINT_FORMAT = "diffhead.head/1"
 
 H = TypeVar("H", bound="ActionHead")
@@ -65,7 +76,7 @@ class HeadConfig(DictConfig):
         cond_dim: C, width of the condition vector.
         action_dim: D, per-step action width (8 for the velocity codec).
         horizon: H, actions per chunk.
-        objective: "flow" | "ddpm" | "shortcut" (DiffusionHead) or "regression"
+        objective: "shortcut" (default) | "flow" | "ddpm" (DiffusionHead) or "regression"
             (RegressionHead).
         width, depth: trunk width and number of residual blocks.
         steps: default sampling steps; None resolves to the sampler's default in
@@ -96,7 +107,7 @@ class HeadConfig(DictConfig):
     cond_dim: int
     action_dim: int = 8
     horizon: int = 1
-    objective: str = "flow"
+    objective: str = "shortcut"
     width: int = 256
     depth: int = 3
     steps: int | None = None
@@ -283,11 +294,12 @@ class DiffusionHead(ActionHead):
     with `steps` Euler steps (default 4).
     objective="ddpm": cosine schedule with K = num_train_steps (100) steps, epsilon prediction;
     sampler "ddim" (eta = 0, trailing spacing, default 10 steps) or "ddpm" (ancestral, all K).
-    objective="shortcut" (shortcut models, Frans et al. 2024): a flow head whose denoiser is
-    also told the step size d. Most of a batch trains flow matching at d = 0; a quarter
-    (SHORTCUT_FRACTION) trains self-consistency, one step of 2d equal to two steps of d, so
-    that 1 or 2 large steps land on a mode where a plain flow's few steps point at the
-    conditional mean. Sampling takes 1, 2, 4, ... steps (default SHORTCUT_STEPS).
+    objective="shortcut" (the default; shortcut models, Frans et al. 2024): a flow head whose
+    denoiser is also told the step size d. Half of a batch trains flow matching at d = 0, the
+    other half (SHORTCUT_FRACTION) self-consistency, one step of 2d equal to two steps of d,
+    with targets from an EMA of the denoiser (`_shortcut_loss`), so that 1 or 2 large steps
+    land on a mode where a plain flow's few steps point at the conditional mean. Sampling
+    takes 1, 2, 4, ... steps (default SHORTCUT_STEPS).
     All clip the result to [-1, 1] (DDPM also clips its x0 prediction at every step).
 
     Shapes: cond (B, C) -> action (B, H, D), with C = cond_dim, H = horizon, D = action_dim.
@@ -299,7 +311,7 @@ class DiffusionHead(ActionHead):
         action_dim: int = 8,
         horizon: int = 1,
         *,
-        objective: str = "flow",
+        objective: str = "shortcut",
         width: int = 256,
         depth: int = 3,
         steps: int | None = None,
@@ -333,6 +345,12 @@ class DiffusionHead(ActionHead):
             flat, cond_dim, width, depth, time_dim, step_embedding=objective == "shortcut"
         )
         self.schedule = CosineSchedule(num_train_steps) if objective == "ddpm" else None
+        # the shortcut targets' EMA denoiser and its update count: training state kept out of
+        # the module tree (no parameters, not in the state dict), rebuilt from the current
+        # weights when missing (a new head, new weights loaded) or on another device or dtype
+        self.__dict__["_sc_target"] = None
+        self.__dict__["_sc_updates"] = 0
+        self.register_load_state_dict_post_hook(_drop_shortcut_target)
 
     def loss(
         self, cond: torch.Tensor, action: torch.Tensor, generator: torch.Generator | None = None
@@ -361,40 +379,76 @@ class DiffusionHead(ActionHead):
     def _shortcut_loss(
         self, cond: torch.Tensor, x: torch.Tensor, eps: torch.Tensor, generator
     ) -> torch.Tensor:
-        """Flow matching at d = 0 on most rows, self-consistency on the first SHORTCUT_FRACTION.
+        """Self-consistency on the first SHORTCUT_FRACTION of the rows, flow matching at d = 0
+        on the rest.
 
-        Self-consistency rows: a level j ~ U{0 .. L-1} gives a step d = 2^-(j+1), t is drawn
-        from the grid {0, d, 2d, ...} with t + 2d <= 1, and the target for one 2d step from z_t
-        is the mean of two d steps of the same network, computed without gradient:
-            s_1 = v(z_t, t, d),  s_2 = v(z_t + d s_1, t + d, d),
+        Self-consistency rows: a level j in {0 .. L-1}, drawn with the relative frequencies
+        SHORTCUT_LEVEL_WEIGHTS, gives a step d = 2^-(j+1); t is drawn from the grid
+        {0, d, 2d, ...} with t + 2d <= 1, and the target for one 2d step from z_t is the mean of
+        two d steps, computed without gradient by the target denoiser T:
+            s_1 = T(z_t, t, d),  s_2 = T(z_t + d s_1, t + d, d),
             target of v(z_t, t, 2d) = (s_1 + s_2) / 2,
         where the finest d (2^-L) is told to the network as d = 0 (the flow-matching velocity).
-        With prediction "data" the velocity target s becomes the clean-action target
-        z_t + (1 - t) s, so both terms are weighted like the flow head's loss.
+        T is an exponential moving average of this head's denoiser (decay
+        SHORTCUT_TARGET_DECAY, updated once per loss call that records gradients, i.e. once
+        per training step): each level learns from the finer ones, and targets from the live
+        weights chase their own noise from step to step, which showed up as blurred or
+        collapsing modes at 1-2 steps. With prediction "data" the velocity target s becomes the
+        clean-action target z_t + (1 - t) s, so both terms are weighted like the flow head's
+        loss.
         """
         B, dtype, device = x.shape[0], x.dtype, x.device
         n = int(B * SHORTCUT_FRACTION)
         L = SHORTCUT_LEVELS
-        j = torch.randint(0, L, (n,), generator=generator, device=device)
+        weights = torch.tensor(SHORTCUT_LEVEL_WEIGHTS, dtype=torch.float64, device=device)
+        j = torch.multinomial(weights, n, replacement=True, generator=generator)
         d = torch.pow(2.0, -(j + 1).to(dtype))
         positions = torch.pow(2.0, (j + 1).to(dtype)) - 1  # t + 2d <= 1
         u = torch.rand(n, generator=generator, dtype=dtype, device=device)
         t_sc = torch.floor(u * positions) * d
         t = torch.cat([t_sc, torch.rand(B - n, generator=generator, dtype=dtype, device=device)])
         z = flow_interpolate(x, eps, t)
+        target_net = self._shortcut_target(update=torch.is_grad_enabled())
         pred = self.denoiser(z, t, cond, torch.cat([2 * d, d.new_zeros(B - n)]))
         data = self.config.prediction == "data"
         with torch.no_grad():
             z0, c0, tv = z[:n], cond[:n], t_sc.unsqueeze(1)
             d_told = torch.where(j + 1 == L, 0.0, d)
             dv = d.unsqueeze(1)
-            s1 = self._velocity(self.denoiser(z0, t_sc, c0, d_told), z0, tv)
+            s1 = self._velocity(target_net(z0, t_sc, c0, d_told), z0, tv)
             z1 = z0 + dv * s1
-            s2 = self._velocity(self.denoiser(z1, t_sc + d, c0, d_told), z1, tv + dv)
+            s2 = self._velocity(target_net(z1, t_sc + d, c0, d_told), z1, tv + dv)
             s = 0.5 * (s1 + s2)
             target_sc = z0 + (1 - tv) * s if data else s
         target_fm = x[n:] if data else x[n:] - eps[n:]
         return F.mse_loss(pred, torch.cat([target_sc, target_fm]))
+
+    @torch.no_grad()
+    def _shortcut_target(self, update: bool) -> Denoiser:
+        """The EMA denoiser of the shortcut targets, first moved one step toward the current
+        weights when `update` (a training step; a validation loss leaves it alone).
+
+        A missing target (a new or loaded head) or one on another device or dtype is a copy of
+        the current denoiser. The decay warms up as min(SHORTCUT_TARGET_DECAY, (1 + k) / (10 + k))
+        over the updates k, so that early targets follow the fast-changing weights."""
+        live = list(self.denoiser.parameters())
+        target = self._sc_target
+        if target is not None:
+            first = next(target.parameters())
+            if (first.dtype, first.device) != (live[0].dtype, live[0].device):
+                target = None
+        if target is None:
+            target = copy.deepcopy(self.denoiser).requires_grad_(False)
+            for p in target.parameters():
+                p.grad = None
+            self.__dict__["_sc_target"] = target
+            self.__dict__["_sc_updates"] = 0
+        elif update:
+            k = self._sc_updates = self._sc_updates + 1
+            decay = min(SHORTCUT_TARGET_DECAY, (1 + k) / (10 + k))
+            for p, q in zip(target.parameters(), live, strict=True):
+                p.lerp_(q, 1.0 - decay)
+        return target
 
     def _velocity(self, out: torch.Tensor, z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """The velocity a denoiser output means at (z, t): (x_hat - z) / (1 - t) for "data"."""
@@ -491,6 +545,11 @@ class DiffusionHead(ActionHead):
             .clamp_(-1.0, 1.0)
             .view(cond.shape[0], self.config.horizon, self.config.action_dim)
         )
+
+
+def _drop_shortcut_target(head: DiffusionHead, incompatible_keys) -> None:
+    """After `load_state_dict`: the next shortcut loss starts its targets from the new weights."""
+    head.__dict__["_sc_target"] = None
 
 
 class RegressionHead(ActionHead):

@@ -110,26 +110,43 @@ def _velocity(head: DiffusionHead, c, w, temb, steps: int):
     return velocity
 
 
+def _grid_key(name: str, steps: int, cond: torch.Tensor) -> tuple:
+    """The key of a sampler's fixed time grid for `Denoiser.prepare_grid`."""
+    return (name, steps, cond.dtype, cond.device)
+
+
 def run_euler(head: DiffusionHead, cond, z, steps: int, generator=None) -> torch.Tensor:
     """Flow matching: Euler steps of dz/dt = v(z, t) from t = 0 (noise) to t = 1 (data)."""
-    t = flow_times(steps).to(cond.device, cond.dtype)
-    c, w, temb = head.denoiser.prepare(cond, t)
+
+    def grids():
+        return flow_times(steps).to(cond.device, cond.dtype), None
+
+    c, w, temb = head.denoiser.prepare_grid(cond, _grid_key("euler", steps, cond), grids)
     return euler_integrate(_velocity(head, c, w, temb, steps), z, steps)
 
 
 def run_shortcut(head: DiffusionHead, cond, z, steps: int, generator=None) -> torch.Tensor:
     """Shortcut model: Euler steps of size d = 1 / steps with the denoiser told d, so that each
     step follows the average velocity over [t, t + d] it was trained to (self-consistency)."""
-    t = flow_times(steps).to(cond.device, cond.dtype)
-    d = torch.full_like(t, shortcut_step_code(steps))
-    c, w, temb = head.denoiser.prepare(cond, t, d)
+
+    def grids():
+        t = flow_times(steps).to(cond.device, cond.dtype)
+        return t, torch.full_like(t, shortcut_step_code(steps))
+
+    c, w, temb = head.denoiser.prepare_grid(cond, _grid_key("shortcut", steps, cond), grids)
     return euler_integrate(_velocity(head, c, w, temb, steps), z, steps)
 
 
 def _run_chain(head: DiffusionHead, cond, z, coef: StepCoefficients, noise) -> torch.Tensor:
-    t = torch.tensor(coef.k, dtype=z.dtype, device=z.device) / head.config.num_train_steps
     den = head.denoiser
-    c, w, temb = den.prepare(cond, t)
+
+    def grids():
+        k = torch.tensor(coef.k, dtype=z.dtype, device=z.device)
+        return k / head.config.num_train_steps, None
+
+    # the schedule's coefficients are a function of (K, steps): so is the grid of k
+    key = _grid_key("ddpm-chain", coef.k, cond)
+    c, w, temb = den.prepare_grid(cond, key, grids)
     x0_model = head.config.prediction == "data"
     return ddpm_denoise(lambda a, i: den.step(a, c, w, temb[i]), z, coef, noise, x0_model=x0_model)
 

@@ -1,6 +1,8 @@
 """DiffusionHead / RegressionHead: interface, fast sampling path, sampler table, shortcut
 objective, config and input checks."""
 
+import warnings
+
 import pytest
 import torch
 
@@ -41,7 +43,7 @@ def test_interface_shapes_range_and_gradients(head):
 
 def test_fast_sampling_step_equals_the_denoiser_forward():
     torch.manual_seed(0)
-    den = DiffusionHead(6, 8, 4, width=64, depth=3).denoiser
+    den = DiffusionHead(6, 8, 4, objective="flow", width=64, depth=3).denoiser
     cond, a, t = torch.randn(5, 6), torch.randn(5, 32), torch.rand(3)
     with torch.no_grad():
         c, w, temb = den.prepare(cond, t)
@@ -106,9 +108,12 @@ def test_temperature_zero_is_deterministic_and_saved_in_the_config():
 
 
 def test_defaults_match_the_documented_ones():
-    head = DiffusionHead(16, horizon=8)
-    assert head.config == HeadConfig(16, 8, 8, "flow", 256, 3, 4, "euler", 100, 64)
+    head = DiffusionHead(16, horizon=8)  # a new head is a shortcut head sampling 2 steps
+    assert head.config == HeadConfig(16, 8, 8, "shortcut", 256, 3, 2, "shortcut", 100, 64)
+    assert head.config == HeadConfig(16, horizon=8) and head.config.prediction == "data"
     assert 400_000 < sum(p.numel() for p in head.parameters()) < 700_000
+    flow = DiffusionHead(16, horizon=8, objective="flow")
+    assert flow.config == HeadConfig(16, 8, 8, "flow", 256, 3, 4, "euler", 100, 64)
     reg = RegressionHead(16, horizon=8)
     assert reg.config.objective == "regression" and reg.config.steps is None
 
@@ -262,3 +267,98 @@ def test_ddpm_can_predict_the_clean_action_and_old_configs_stay_epsilon():
         HeadConfig(4, objective="ddpm", prediction="velocity")
     with pytest.raises(ValueError, match="prediction applies to flow, shortcut and ddpm"):
         HeadConfig(4, objective="regression", prediction="data")
+
+
+def test_shortcut_targets_come_from_an_ema_of_the_denoiser_kept_out_of_the_state_dict():
+    from diffhead.heads import SHORTCUT_LEVEL_WEIGHTS, SHORTCUT_TARGET_DECAY
+
+    assert len(SHORTCUT_LEVEL_WEIGHTS) == SHORTCUT_LEVELS and min(SHORTCUT_LEVEL_WEIGHTS) > 0
+    torch.manual_seed(0)
+    head = DiffusionHead(3, 2, 2, objective="shortcut", **TINY)
+    keys = set(head.state_dict())
+    n_params = len(list(head.parameters()))
+    cond, action = torch.randn(32, 3), torch.rand(32, 2, 2) * 2 - 1
+    opt = torch.optim.SGD(head.parameters(), lr=0.1)
+    loss = head.loss(cond, action, generator=torch.Generator().manual_seed(1))
+    target = head._sc_target  # a copy of the weights the first loss saw
+    assert set(head.state_dict()) == keys and len(list(head.parameters())) == n_params
+    assert not any(p.requires_grad for p in target.parameters())
+    before = [p.clone() for p in target.parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(before, head.denoiser.parameters(), strict=True))
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    assert all(p.grad is None for p in target.parameters())
+    with torch.no_grad():  # a validation loss leaves the target alone
+        head.loss(cond, action)
+    assert all(torch.equal(a, b) for a, b in zip(before, target.parameters(), strict=True))
+    head.loss(cond, action)  # a training loss moves it toward the live weights (warm-up decay)
+    decay = min(SHORTCUT_TARGET_DECAY, 2 / 11)
+    for old, new, live in zip(before, target.parameters(), head.denoiser.parameters(), strict=True):
+        torch.testing.assert_close(new, old + (1 - decay) * (live.detach() - old))
+    head.double()  # another dtype: the target is rebuilt from the current weights
+    head.loss(cond.double(), action.double())
+    assert next(head._sc_target.parameters()).dtype == torch.float64
+    other = DiffusionHead(3, 2, 2, objective="shortcut", **TINY).double()
+    wrapper = torch.nn.ModuleDict({"head": head})  # loaded as part of a larger module
+    wrapper.load_state_dict({f"head.{k}": v for k, v in other.state_dict().items()})
+    assert head._sc_target is None  # new weights: the next loss starts from them
+    head.loss(cond.double(), action.double())
+    for new, live in zip(head._sc_target.parameters(), other.denoiser.parameters(), strict=True):
+        assert torch.equal(new, live)
+
+
+class Denoise(torch.nn.Module):
+    """head.denoise(cond, z) with a fixed plan, as a module to trace."""
+
+    def __init__(self, head, sampler, steps):
+        super().__init__()
+        self.head, self.plan = head, (sampler, steps)
+
+    def forward(self, cond, z):
+        return self.head.denoise(cond, z, *self.plan)
+
+
+@pytest.mark.parametrize("objective", ["flow", "shortcut", "ddpm"])
+def test_sampling_reuses_the_grid_features_and_still_reads_every_weight(objective):
+    """The sinusoidal features of a sampler's grid are kept between calls; the embedding
+    weights are read every call, so a weight change (even through .data) shows at once."""
+    torch.manual_seed(0)
+    head = DiffusionHead(4, 3, 2, objective=objective, **TINY)
+    cond, z = torch.randn(5, 4), torch.randn(5, 6)
+    sampler, steps, _ = head.resolve()
+    den = head.denoiser
+    t = torch.linspace(0, 0.9, 3)
+    d = torch.full_like(t, 0.25) if objective == "shortcut" else None
+
+    def fresh():
+        den._grid_features.clear()
+        return head.denoise(cond, z.clone(), sampler, steps)
+
+    def same(rows_a, rows_b):
+        return all(torch.equal(a, b) for a, b in zip(rows_a, rows_b, strict=True))
+
+    with torch.no_grad():
+        first = fresh()
+        assert len(den._grid_features) == 1
+        assert torch.equal(head.denoise(cond, z.clone(), sampler, steps), first)
+        rows = den.prepare_grid(cond, ("test", 3), lambda: (t, d))[2]
+        assert same(rows, den.prepare(cond, t, d)[2])
+        den.time_mlp[1].weight.data.mul_(1.5)  # invisible to version counters
+        moved = den.prepare_grid(cond, ("test", 3), lambda: (t, d))[2]
+        assert not torch.equal(moved[0], rows[0])
+        assert same(moved, den.prepare(cond, t, d)[2])
+        assert torch.equal(head.denoise(cond, z.clone(), sampler, steps), fresh())
+        den._grid_features.clear()  # traced or inference-mode calls keep nothing
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit.trace
+            # (check_trace would rerun the function eagerly, which may keep features)
+            traced = torch.jit.trace(Denoise(head, sampler, steps), (cond, z), check_trace=False)
+        with torch.inference_mode():
+            head.denoise(cond, z.clone(), sampler, steps)
+        assert not den._grid_features
+        assert torch.equal(traced(cond, z.clone()), fresh())
+        head.double()  # another dtype: the features are recomputed
+        assert not den._grid_features
+        assert head.denoise(cond.double(), z.double(), sampler, steps).dtype == torch.float64
