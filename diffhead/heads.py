@@ -53,7 +53,9 @@ from diffhead.serialization import (
     save_checkpoint,
 )
 
-OBJECTIVES = ("flow", "ddpm", "shortcut", "regression")
+DIFFUSION_OBJECTIVES = tuple(dict.fromkeys(entry.objective for entry in SAMPLERS.values()))
+"""The objectives of `DiffusionHead`: those the sampler table (`diffhead.samplers`) can run."""
+OBJECTIVES = (*DIFFUSION_OBJECTIVES, "regression")
 FLOW_OBJECTIVES = ("flow", "shortcut")  # the objectives that take a `prediction`
 FLOW_PREDICTIONS = ("data", "velocity")
 DDPM_PREDICTIONS = (None, "data")  # None: epsilon, the paper's (and the shipped checkpoint's)
@@ -337,7 +339,7 @@ class DiffusionHead(ActionHead):
             temperature,
         )
         if config.objective == "regression":
-            valid = ", ".join(o for o in OBJECTIVES if o != "regression")
+            valid = ", ".join(DIFFUSION_OBJECTIVES)
             raise ValueError(f"objective 'regression' is RegressionHead; valid here: {valid}")
         self.config = config
         flat = horizon * action_dim

@@ -5,12 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from diffhead.adapters import DECODERS, ENCODERS
+from diffhead.heads import DIFFUSION_OBJECTIVES
 from diffhead.sim.observation import check_observation, legacy_observation
 from diffhead.sim.sampling import SAMPLING_SETS
 
 from .base import RunConfig
 
-OBJECTIVES = ("flow", "ddpm", "shortcut")
+OBJECTIVES = DIFFUSION_OBJECTIVES
+"""The `objective` choices of a diffusion head (the sampler table's)."""
 
 
 @dataclass(frozen=True)
