@@ -35,7 +35,6 @@ LEARNED = (
     "diffusionvs-pose",
     "regression-pose",
     "diffusionvs-abc",
-    "regression-abc",
     "diffusionvs-exact",
     "regression-exact",
     "diffusionvs-exact@1",

@@ -1,4 +1,4 @@
-"""The training presets that produce the shipped checkpoints (`diffhead train --preset NAME`).
+"""The training presets of the shipped checkpoints (`diffhead train --preset NAME`).
 
 All share one budget (frames, updates, envs, network size) so that Table I compares the heads
 and the inputs at an equal training budget; only the head, the input and the observation model
@@ -46,7 +46,9 @@ PRESETS.update(
 )
 """The `-abc` pair is stage 2 on Sets A, B and C mixed (a third of the envs each), for Sets B
 and C, which Set-A training does not carry over to; 1M frames, since its validation success was
-still rising at the end of a 600k-frame run."""
+still rising at the end of a 600k-frame run. An `-abc` checkpoint ships only if it beats the
+Set-A policy of its head on both B and C (validation seed 1, `detector`); `regression-abc` did
+not, so its preset is kept to reproduce the comparison but it is not shipped (README)."""
 
 
 def preset(name: str) -> TrainConfig:
