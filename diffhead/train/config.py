@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from diffhead.adapters import DECODERS, ENCODERS
-from diffhead.heads import DIFFUSION_OBJECTIVES
+from diffhead.heads import DDPM_PREDICTIONS, DIFFUSION_OBJECTIVES, FLOW_PREDICTIONS
 from diffhead.sim.observation import check_observation, legacy_observation
 from diffhead.sim.sampling import SAMPLING_SETS
 
@@ -92,8 +92,15 @@ class TrainConfig(RunConfig):
                 )
         if self.n_act is not None and not 1 <= self.n_act <= self.horizon:
             raise ValueError(f"n_act must be in [1, horizon={self.horizon}], got {self.n_act}")
-        if self.prediction is not None and (self.head, self.objective) != ("diffusion", "flow"):
-            raise ValueError("prediction applies to the flow diffusion head only")
+        if self.prediction is not None:
+            if self.head != "diffusion":
+                raise ValueError("prediction applies to the diffusion head only")
+            allowed = DDPM_PREDICTIONS if self.objective == "ddpm" else FLOW_PREDICTIONS
+            if self.prediction not in allowed:
+                raise ValueError(
+                    f"prediction {self.prediction!r} does not apply to a {self.objective} head; "
+                    f"valid: {', '.join(str(p) for p in allowed)}"
+                )
         if self.warmup_frames >= self.frames and not self.static:
             raise ValueError(f"warmup_frames must be in [0, frames), got {self.warmup_frames}")
         if (
