@@ -1,8 +1,8 @@
-"""Why the shipped DDPM head servoes worse than the flow head: where its error comes from.
+"""Why the epsilon-predicting DDPM head servoes worse than the flow head: where its error lies.
 
 On expert-labelled Set-A states (the expert's 8-step chunks encoded by the codec, the targets
-both heads were trained on) this measures, for the shipped `diffusionvs-ddpm` (epsilon
-prediction, cosine schedule, K = 100) against the shipped `diffusionvs` (flow):
+both heads were trained on) this measures, for the shipped `diffusionvs-ddpm-eps` (epsilon
+prediction, the paper's; cosine schedule, K = 100) against the shipped `diffusionvs` (flow):
 
 * loss by timestep: the epsilon MSE at step k and the clean-action error it implies,
   x0_hat = (a_k - sqrt(1 - ab_k) eps_hat) / sqrt(ab_k), whose error is the epsilon error
@@ -104,7 +104,7 @@ def main() -> None:
         obs, _ = env.step(twist)
     expert = torch.as_tensor(env.expert_chunk(8), dtype=torch.float32)
     x = obs_to_tensors(obs)
-    ddpm, flow = ServoPolicy.load("diffusionvs-ddpm"), ServoPolicy.load("diffusionvs")
+    ddpm, flow = ServoPolicy.load("diffusionvs-ddpm-eps"), ServoPolicy.load("diffusionvs")
     feature = ddpm.encoder(x, None)[0]
     head, codec = ddpm.decoder.head, ddpm.decoder.codec
     x0 = codec.encode(expert).flatten(1)  # (n, 64) the training target

@@ -331,8 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--preset",
-        help="a shipped checkpoint's preset: diffusionvs, "
-        "diffusionvs-ddpm, regression, diffusionvs-pose, regression-pose",
+        help="a training preset (diffhead.train.presets), e.g. diffusionvs, regression, "
+        "diffusionvs-pose, diffusionvs-abc, diffusionvs-ddpm, diffusionvs-shortcut",
     )
     t.add_argument(
         "--backbone",

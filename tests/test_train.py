@@ -27,7 +27,7 @@ from diffhead.train import (
     build_policy,
     transition_specs,
 )
-from diffhead.train.presets import PRESETS, preset
+from diffhead.train.presets import NOT_SHIPPED, PRESETS, preset
 from diffhead.train.runlog import RunFolder, RunFolderLocked
 from diffhead.train.sequence import SequenceConfig
 
@@ -329,7 +329,8 @@ def test_train_config_round_trips_and_presets_cover_the_shipped_names():
     assert cfg.total_updates == (1000 - 10) // cfg.frames_per_update
     assert TrainConfig(static=True, frames=512, epochs=3, batch_size=64).total_updates == 24
     shipped = {p.stem for p in CHECKPOINTS.glob("*.json")} - {"graphvs", "graphdiffvs"}
-    assert set(PRESETS) == shipped  # every preset made a shipped checkpoint, and back
+    assert set(PRESETS) - set(NOT_SHIPPED) == shipped  # each made a shipped checkpoint, and back
+    assert set(NOT_SHIPPED) <= set(PRESETS)
     assert preset("diffusionvs-ddpm").objective == "ddpm"
     assert preset("regression-pose").head == "regression" and preset("regression-pose").with_pose
 

@@ -15,12 +15,15 @@ _BASE = TrainConfig(frames=600_000, num_envs=128, frames_per_update=32, eval_eve
 
 PRESETS: dict[str, TrainConfig] = {
     "diffusionvs-exact": _BASE,
-    "diffusionvs-ddpm": _BASE.replace(objective="ddpm"),
+    "diffusionvs-ddpm": _BASE.replace(objective="ddpm", prediction="data"),
+    "diffusionvs-ddpm-eps": _BASE.replace(objective="ddpm"),
     "regression-exact": _BASE.replace(head="regression"),
     "diffusionvs-pose-exact": _BASE.replace(with_pose=True),
     "regression-pose-exact": _BASE.replace(head="regression", with_pose=True),
 }
-"""Stage 1: noise-free training on exact corners, a receding horizon of n_act = 4."""
+"""Stage 1: noise-free training on exact corners, a receding horizon of n_act = 4. The DDPM arm
+predicts the clean action (`prediction="data"`); `diffusionvs-ddpm-eps` is the paper's epsilon
+prediction, which does not servo (README, benchmarks/ddpm_diagnosis.py)."""
 
 NOISE_AWARE = _BASE.replace(frames=400_000, observation="detector", n_act=1)
 """Stage 2 of the shipped policies: fine-tune a stage-1 checkpoint acting on the calibrated
@@ -49,6 +52,18 @@ and C, which Set-A training does not carry over to; 1M frames, since its validat
 still rising at the end of a 600k-frame run. An `-abc` checkpoint ships only if it beats the
 Set-A policy of its head on both B and C (validation seed 1, `detector`); `regression-abc` did
 not, so its preset is kept to reproduce the comparison but it is not shipped (README)."""
+
+PRESETS["diffusionvs-shortcut"] = NOISE_AWARE.replace(objective="shortcut", frames=1_000_000)
+"""The few-step arm: a shortcut head (1, 2, 4, ... sampling steps from one checkpoint), trained
+in one stage on `detector` observations for the budget of both stages of `diffusionvs` (a
+shortcut denoiser also reads the step size, so it cannot start from a flow checkpoint)."""
+
+
+NOT_SHIPPED: dict[str, str] = {
+    "regression-abc": "missed the -abc shipping rule on Set B",
+    "diffusionvs-shortcut": "in training",
+}
+"""Presets kept to reproduce a comparison whose checkpoint is not shipped, and why."""
 
 
 def preset(name: str) -> TrainConfig:
