@@ -33,6 +33,7 @@ POLICIES = {  # name: the regression policy it is compared with
     "regression": "regression",
     "diffusionvs": "regression",
     "diffusionvs-ddpm": "regression",
+    "diffusionvs-shortcut": "regression",
     "graphvs": "graphvs",
     "graphdiffvs": "graphvs",
 }

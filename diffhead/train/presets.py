@@ -56,12 +56,12 @@ not, so its preset is kept to reproduce the comparison but it is not shipped (RE
 PRESETS["diffusionvs-shortcut"] = NOISE_AWARE.replace(objective="shortcut", frames=1_000_000)
 """The few-step arm: a shortcut head (1, 2, 4, ... sampling steps from one checkpoint), trained
 in one stage on `detector` observations for the budget of both stages of `diffusionvs` (a
-shortcut denoiser also reads the step size, so it cannot start from a flow checkpoint)."""
+shortcut denoiser also reads the step size, so it cannot start from a flow checkpoint). It
+ships if it reaches 90 % at its default 2 steps on 200 validation episodes (seed 1, `detector`)."""
 
 
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
-    "diffusionvs-shortcut": "in training",
 }
 """Presets kept to reproduce a comparison whose checkpoint is not shipped, and why."""
 
