@@ -70,6 +70,26 @@ CHECKPOINT_FORMAT = "diffhead.head/1"
 H = TypeVar("H", bound="ActionHead")
 
 
+def check_prediction(objective: str, prediction: str | None) -> str | None:
+    """The prediction a head of `objective` uses for the requested `prediction` (None: the
+    objective's default: "data" for flow and shortcut, epsilon for DDPM), or a ValueError
+    naming the valid ones. Used by `HeadConfig` and by the training configs."""
+    if objective in FLOW_OBJECTIVES:
+        prediction = "data" if prediction is None else prediction
+        if prediction not in FLOW_PREDICTIONS:
+            raise ValueError(
+                f"unknown flow prediction {prediction!r}; valid: {', '.join(FLOW_PREDICTIONS)}"
+            )
+    elif objective == "ddpm":
+        if prediction not in DDPM_PREDICTIONS:
+            raise ValueError(
+                f"unknown ddpm prediction {prediction!r}; valid: None (epsilon), 'data'"
+            )
+    elif prediction is not None:
+        raise ValueError(f"prediction applies to flow, shortcut and ddpm heads, not {objective!r}")
+    return prediction
+
+
 @dataclass(frozen=True)
 class HeadConfig(DictConfig):
     """Everything needed to rebuild a head (its weights aside).
@@ -145,22 +165,7 @@ class HeadConfig(DictConfig):
             raise ValueError(
                 f"unknown objective {self.objective!r}; valid: {', '.join(OBJECTIVES)}"
             )
-        if self.objective in FLOW_OBJECTIVES:
-            prediction = "data" if self.prediction is None else self.prediction
-            if prediction not in FLOW_PREDICTIONS:
-                raise ValueError(
-                    f"unknown flow prediction {prediction!r}; valid: {', '.join(FLOW_PREDICTIONS)}"
-                )
-            object.__setattr__(self, "prediction", prediction)
-        elif self.objective == "ddpm":
-            if self.prediction not in DDPM_PREDICTIONS:
-                raise ValueError(
-                    f"unknown ddpm prediction {self.prediction!r}; valid: None (epsilon), 'data'"
-                )
-        elif self.prediction is not None:
-            raise ValueError(
-                f"prediction applies to flow, shortcut and ddpm heads, not {self.objective!r}"
-            )
+        object.__setattr__(self, "prediction", check_prediction(self.objective, self.prediction))
         object.__setattr__(self, "temperature", _check_temperature(self.temperature))
         if self.objective == "regression":
             if self.sampler is not None or self.steps is not None or self.temperature != 1.0:

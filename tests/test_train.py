@@ -621,7 +621,7 @@ def test_the_run_log_records_the_observation_model_with_its_parameters(tmp_path)
 def test_train_config_takes_the_predictions_each_diffusion_objective_has():
     assert TrainConfig(objective="ddpm", prediction="data").prediction == "data"
     assert TrainConfig(objective="flow", prediction="velocity").prediction == "velocity"
-    with pytest.raises(ValueError, match="does not apply to a ddpm head"):
+    with pytest.raises(ValueError, match="unknown ddpm prediction"):
         TrainConfig(objective="ddpm", prediction="velocity")
     with pytest.raises(ValueError, match="diffusion head only"):
         TrainConfig(head="regression", prediction="data")

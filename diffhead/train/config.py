@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from diffhead.adapters import DECODERS, ENCODERS
-from diffhead.heads import DDPM_PREDICTIONS, DIFFUSION_OBJECTIVES, FLOW_PREDICTIONS
+from diffhead.heads import DIFFUSION_OBJECTIVES, check_prediction
 from diffhead.sim.observation import check_observation, legacy_observation
 from diffhead.sim.sampling import SAMPLING_SETS
 
@@ -95,12 +95,7 @@ class TrainConfig(RunConfig):
         if self.prediction is not None:
             if self.head != "diffusion":
                 raise ValueError("prediction applies to the diffusion head only")
-            allowed = DDPM_PREDICTIONS if self.objective == "ddpm" else FLOW_PREDICTIONS
-            if self.prediction not in allowed:
-                raise ValueError(
-                    f"prediction {self.prediction!r} does not apply to a {self.objective} head; "
-                    f"valid: {', '.join(str(p) for p in allowed)}"
-                )
+            check_prediction(self.objective, self.prediction)
         if self.warmup_frames >= self.frames and not self.static:
             raise ValueError(f"warmup_frames must be in [0, frames), got {self.warmup_frames}")
         if (
