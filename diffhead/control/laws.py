@@ -80,24 +80,35 @@ def _enforce(xi: np.ndarray, A: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.
     """Move twists xi (B, 6) that violate a . xi >= b onto the boundary, in the metric of the
     normal matrix A (B, 6, 6) (see `least_squares_twist`)."""
     short = b - np.einsum("bi,bi->b", a, xi)
-    if not np.any(short > 0):
+    rows = np.flatnonzero(short > 0)  # usually few: only those rows pay the pseudo-inverse
+    if rows.size == 0:
         return xi
-    Ainv_a = (np.linalg.pinv(A) @ a[..., None])[..., 0]
-    denom = np.einsum("bi,bi->b", a, Ainv_a)
-    step = np.where((short > 0) & (denom > 0), short / np.where(denom > 0, denom, 1.0), 0.0)
-    return xi + step[:, None] * Ainv_a
+    Ainv_a = (np.linalg.pinv(A[rows]) @ a[rows, :, None])[..., 0]
+    denom = np.einsum("bi,bi->b", a[rows], Ainv_a)
+    step = np.where(denom > 0, short[rows] / np.where(denom > 0, denom, 1.0), 0.0)
+    xi = xi.copy()
+    xi[rows] += step[:, None] * Ainv_a
+    return xi
+
+
+def tag_planes(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each tag's plane seen from the camera: (n (B, T, 3), d (B, T)) from board corners
+    P (B, 4T, 3) in the camera frame, in the board's order (tag by tag TL, TR, BR, BL). n is the
+    unit normal out of the printed face, d the camera centre's signed distance to the plane (m):
+    d > 0 on the printed side, where the tag can be seen (0 for a degenerate tag)."""
+    P = np.asarray(P, dtype=np.float64)
+    tags = P.reshape(len(P), P.shape[1] // 4, 4, 3)
+    tl, tr, bl = tags[:, :, 0], tags[:, :, 1], tags[:, :, 3]
+    n = np.cross(bl - tl, tr - tl)
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return n, -np.einsum("btc,btc->bt", n, tl)
 
 
 def board_plane(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The board's plane seen from the camera: (n (B, 3), d (B,)) from board corners P (B, N, 3)
-    in the camera frame, in the board's order (tag by tag TL, TR, BR, BL; the first tag is used).
-    n is the unit normal out of the printed face, d the camera centre's signed distance to the
-    plane (m): d > 0 on the printed side, where the tag can be seen."""
-    P = np.asarray(P, dtype=np.float64)
-    tl, tr, bl = P[:, 0], P[:, 1], P[:, 3]
-    n = np.cross(bl - tl, tr - tl)
-    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    return n, -np.einsum("bi,bi->b", n, tl)
+    """The board's plane, (n (B, 3), d (B,)): `tag_planes` of its first tag (the tags of a
+    board are coplanar)."""
+    n, d = tag_planes(P)
+    return n[:, 0], d[:, 0]
 
 
 def plane_barrier(P: np.ndarray, clearance: float, rate: float) -> tuple[np.ndarray, np.ndarray]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from diffhead.control.laws import tag_planes
 from diffhead.sim.camera import Camera
 
 MIN_DEPTH = 0.1
@@ -27,8 +28,5 @@ def facing(P: np.ndarray) -> np.ndarray:
     P: (k, N, 3) board corners in the camera frame, tag by tag TL, TR, BR, BL. A camera below the
     board plane (world z <= 0) would otherwise still project the tag, mirrored; a renderer shows
     the board's back there and a detector finds nothing."""
-    tags = P.reshape(len(P), P.shape[1] // 4, 4, 3)
-    tl, tr, bl = tags[:, :, 0], tags[:, :, 1], tags[:, :, 3]
-    out = np.cross(bl - tl, tr - tl)  # normal out of the printed face
-    seen = np.einsum("ktc,ktc->kt", out, tl) < 0  # camera (origin) in front of that face
-    return np.repeat(seen, 4, axis=1)
+    _, d = tag_planes(P)
+    return np.repeat(d > 0, 4, axis=1)
