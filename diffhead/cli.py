@@ -310,6 +310,7 @@ def _run_flags(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from diffhead.adapters import DECODERS, ENCODERS
     from diffhead.control import CONTROLLERS
+    from diffhead.heads import DIFFUSION_OBJECTIVES, FLOW_PREDICTIONS
     from diffhead.sim import BOARD_PRESETS
     from diffhead.sim.detect import DEFAULT_REFINE, REFINE_METHODS
 
@@ -322,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="verb", required=True)
 
+    from diffhead.train.sequence import INITS, TEACHERS
+
+    weight_inits = [i for i in INITS if i != "scratch"]  # the inits that read --init-weights
     online, sequence = ENCODERS.backbones("online"), ENCODERS.backbones("sequence")
     t = sub.add_parser(
         "train",
@@ -343,11 +347,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     # the deprecated spelling's flags (see train-sequence), refused for online runs
     t.add_argument("--init-weights", help=argparse.SUPPRESS)
-    t.add_argument("--init", choices=["cns-encoder", "cns"], help=argparse.SUPPRESS)
+    t.add_argument("--init", choices=weight_inits, help=argparse.SUPPRESS)
     t.add_argument("--num-envs", type=int, help=argparse.SUPPRESS)
-    t.add_argument("--teacher", choices=["pbvs", "hybrid"], help=argparse.SUPPRESS)
+    t.add_argument("--teacher", choices=TEACHERS, help=argparse.SUPPRESS)
     t.add_argument("--head", choices=DECODERS.names("online"))
-    t.add_argument("--objective", choices=["flow", "ddpm", "shortcut"])
+    t.add_argument("--objective", choices=DIFFUSION_OBJECTIVES)
     t.add_argument("--with-pose", action="store_true", help="append the true relative pose")
     t.add_argument("--static", action="store_true", help="static dataset baseline (Table V)")
     t.add_argument(
@@ -357,8 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--prediction",
-        choices=["data", "velocity"],
-        help="flow head output (default data; velocity = Algorithm 1 unweighted)",
+        choices=FLOW_PREDICTIONS,
+        help="what the head predicts: flow / shortcut data (default) or velocity (Algorithm 1 "
+        "unweighted); DDPM data (the clean action; default: the noise)",
     )
     t.add_argument("--epochs", type=int, help="static: passes over the dataset")
     t.add_argument(
@@ -396,14 +401,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     q.add_argument(
         "--init",
-        choices=["cns-encoder", "cns"],
+        choices=weight_inits,
         help="with --init-weights: cns-encoder (default) gives both arms a random "
         "decoder; cns also keeps CNS's GraphVS decoder",
     )
     q.add_argument("--num-envs", type=int, help="parallel envs (split evenly over the sets)")
     q.add_argument(
         "--teacher",
-        choices=["pbvs", "hybrid"],
+        choices=TEACHERS,
         help="straight-line PBVS (default, CNS's) or the visibility-keeping hybrid expert",
     )
     q.add_argument(
