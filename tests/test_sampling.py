@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from diffhead.sim import SAMPLE_MARGIN_PX, SAMPLING_SETS, Camera, TagBoard
-from diffhead.sim.sampling import MIN_DEPTH, get_sampling_set, visible_poses
+from diffhead.sim.sampling import get_sampling_set, visible_poses
+from diffhead.sim.visibility import MIN_DEPTH
 
 
 def test_sets_are_the_papers_table_ii():

@@ -17,7 +17,6 @@ import numpy as np
 
 from diffhead.sim.board import TagBoard
 from diffhead.sim.camera import Camera
-from diffhead.sim.visibility import MIN_DEPTH as MIN_DEPTH  # where it was first defined
 from diffhead.sim.visibility import in_view
 
 SAMPLE_MARGIN_PX = 20.0
