@@ -161,6 +161,11 @@ class OnnxPolicy:
         self.n_obs, self.n_points = int(meta["diffhead.n_obs"]), int(meta["diffhead.n_points"])
         self.seed = int(meta["diffhead.seed"])
         self.dtype = getattr(torch, meta["diffhead.dtype"])
+        self._np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
+        from diffhead.backbones.corners import CornerEncoder
+
+        encoder = json.loads(meta["diffhead.policy"])["encoder"]
+        self._observe = CornerEncoder.from_config(encoder).estimate_pose  # PnP pose if it has one
         self.generator = torch.Generator().manual_seed(self.seed)
         from .policy import ActionQueue
 
@@ -203,14 +208,14 @@ class OnnxPolicy:
                 f"this policy reads n_obs={self.n_obs} frames of {self.n_points} "
                 f"points, got {obs.n_obs} of {obs.n_points}"
             )
+        obs = self._observe(obs)
         self._queue.start(obs.batch_size)
         ok = np.asarray(obs.valid, dtype=bool).all(axis=-1)  # the corner encoder's can_act
         need = self._queue.due(ok)
         if need.any():
             rows = np.flatnonzero(need)
-            np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
             feed = {
-                k: np.ascontiguousarray(np.asarray(getattr(obs, k))[rows], dtype=np_dtype)
+                k: np.ascontiguousarray(np.asarray(getattr(obs, k))[rows], dtype=self._np_dtype)
                 for k in self.inputs
             }
             if self.noise_dim:  # a deterministic decoder's graph has no noise input

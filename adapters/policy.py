@@ -220,6 +220,7 @@ class ServoPolicy(nn.Module):
     def act(self, obs: ServoObs) -> np.ndarray:
         """Twists (B, 6) float64 in the camera frame (m/s, rad/s) for a batch of observations."""
         self._check(obs)
+        obs = self.observe(obs)
         if self._queue.start(obs.batch_size):
             self._state = None
         x = obs_to_tensors(obs, self._dtype())
@@ -239,6 +240,13 @@ class ServoPolicy(nn.Module):
             chunk = self._sample(feat) * self.encoder.twist_scale(sub)[:, None, :]
             self._queue.fill(need, chunk[:, : self.n_act].double().numpy())
         return self._queue.pop(ok)
+
+    def observe(self, obs: ServoObs) -> ServoObs:
+        """The observation as the network reads it: for an encoder that estimates the pose
+        from the corners (`CornerEncoder(pose_points=...)`), obs with `pose` replaced by that
+        estimate; obs itself otherwise. The online collector stores what this returns."""
+        estimate = getattr(self.encoder, "estimate_pose", None)
+        return obs if estimate is None else estimate(obs)
 
     def _sample(self, feature: torch.Tensor) -> torch.Tensor:
         """Twist chunk (B, H, 6) from the decoder, with the policy's generator when it has one."""

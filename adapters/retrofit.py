@@ -5,7 +5,7 @@ from __future__ import annotations
 from torch import nn
 
 from diffhead.codec import VelocityCodec
-from diffhead.heads import DiffusionHead
+from diffhead.heads import DIFFUSION_OBJECTIVES, DiffusionHead, HeadConfig
 
 from .decoders import DiffusionDecoder
 
@@ -23,7 +23,7 @@ def infer_in_features(module: nn.Module) -> int | None:
 def retrofit(
     model: nn.Module,
     attr: str = "decoder",
-    objective: str = "flow",
+    objective: str = HeadConfig.objective,
     *,
     in_features: int | None = None,
     codec: VelocityCodec | None = None,
@@ -36,7 +36,9 @@ def retrofit(
     objects, same weights), and `model.<attr>(feature)` still returns a (B, 6) twist (the first
     action of the sampled chunk), so `model(...)` keeps its output shape. Train the new decoder
     with `model.<attr>.loss(feature, target_twist)`. `head_kwargs` go to DiffusionHead (horizon,
-    width, depth, steps, ...). The new decoder takes the old one's device and dtype.
+    width, depth, steps, ...). `objective` defaults to a new head's (`HeadConfig`: "shortcut",
+    which keeps the modes at 1-2 sampling steps). The new decoder takes the old one's device
+    and dtype.
 
     Returns `model` (modified in place) for one-line use: `net = retrofit(net)`.
     """
@@ -52,8 +54,10 @@ def retrofit(
             f"cannot infer the input width of {type(model).__name__}.{attr} "
             f"({type(old).__name__} has no nn.Linear); pass retrofit(..., in_features=F)"
         )
-    if objective not in ("flow", "ddpm"):
-        raise ValueError(f"unknown objective {objective!r}; valid: flow, ddpm")
+    if objective not in DIFFUSION_OBJECTIVES:
+        raise ValueError(
+            f"unknown objective {objective!r}; valid: {', '.join(DIFFUSION_OBJECTIVES)}"
+        )
     head = DiffusionHead(width, objective=objective, **head_kwargs)
     decoder = DiffusionDecoder(head, codec, output="twist")
     param = next(iter(old.parameters()), None)

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from torch import nn
 
 from diffhead._checks import MAX_OBS, MAX_POINTS, check_keys, check_size, check_tensor
+from diffhead.obs import ServoObs
 from diffhead.registry import register_encoder
 
 if TYPE_CHECKING:
@@ -38,33 +42,73 @@ class CornerEncoder(nn.Module):
         with_pose: append the true relative pose T_dc (the paper's "w/ Pose" rows) as its
             translation (3, m) and the first two columns of its rotation (6): a continuous
             rotation code, unlike axis-angle, which jumps at 180 deg of relative yaw.
+        pose_points: (N, 3) the target's corners in its own frame (metres), or None. Given
+            (with with_pose), the pose is not the privileged one but estimated from the two
+            views' corners by PnP against these points (`estimate_pose`, which ServoPolicy
+            calls before the network): a policy that reads only what a camera gives, plus the
+            known tag geometry, as a PnP controller does.
+        with_pose_error: (with with_pose) also append the pose's error decoupled like the
+            corner error: the direction t / |t| and log-magnitude log(|t| + ERROR_EPS) /
+            LOG_SCALE of its translation t, and the same of s = vee(R - R^T) / 2 = sin(angle)
+            * axis for its rotation (8 numbers). Near the goal t and s are millimetres and
+            milliradians, which the raw pose hands the MLP as tiny differences of O(1) inputs.
 
     obs keys: "current" (B, T, N, 2), "desired" (B, N, 2), and "pose" (B, 4, 4) if with_pose.
-    feature_dim = 2 N (T + 1) (+ 4 N + 1 with error) (+ 9 with pose): 16 for the paper's 4
-    corners and T = 1 (33 with the error features).
+    feature_dim = 2 N (T + 1) (+ 4 N + 1 with error) (+ 9 with pose) (+ 8 with pose error): 16
+    for the paper's 4 corners and T = 1 (33 with the error features).
     """
 
     stateful = False
 
     def __init__(
-        self, n_points: int = 4, n_obs: int = 1, with_error: bool = True, with_pose: bool = False
+        self,
+        n_points: int = 4,
+        n_obs: int = 1,
+        with_error: bool = True,
+        with_pose: bool = False,
+        pose_points: Sequence[Sequence[float]] | None = None,
+        with_pose_error: bool = False,
     ) -> None:
         super().__init__()
         if n_points < 1 or n_obs < 1:
             raise ValueError(f"need n_points >= 1 and n_obs >= 1, got {n_points}, {n_obs}")
         self.n_points, self.n_obs = int(n_points), int(n_obs)
         self.with_error, self.with_pose = bool(with_error), bool(with_pose)
+        self.with_pose_error = bool(with_pose_error)
+        if self.with_pose_error and not self.with_pose:
+            raise ValueError("with_pose_error needs with_pose=True")
+        self.pose_points = None
+        if pose_points is not None:
+            try:
+                points = np.asarray(pose_points, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"pose_points must be {self.n_points} 3D points (metres), got {pose_points!r}"
+                ) from None
+            if not self.with_pose:
+                raise ValueError("pose_points (a PnP pose estimate) needs with_pose=True")
+            if points.shape != (self.n_points, 3) or not np.all(np.isfinite(points)):
+                raise ValueError(
+                    f"pose_points must be {self.n_points} finite 3D points (metres), got "
+                    f"shape {points.shape}"
+                )
+            if self.n_points < 4:
+                raise ValueError(f"a PnP pose needs at least 4 points, got {self.n_points}")
+            self.pose_points = points
         n = 2 * self.n_points
         self.feature_dim = (
             n * (self.n_obs + 1)
             + (2 * n + 1 if self.with_error else 0)
             + (9 if self.with_pose else 0)
+            + (8 if self.with_pose_error else 0)
         )
 
     def extra_repr(self) -> str:
         return (
             f"n_points={self.n_points}, n_obs={self.n_obs}, with_error={self.with_error}, "
             f"with_pose={self.with_pose}"
+            + (", pose=PnP" if self.pose_points is not None else "")
+            + (", with_pose_error=True" if self.with_pose_error else "")
         )
 
     def config(self) -> dict:
@@ -74,29 +118,60 @@ class CornerEncoder(nn.Module):
             "n_obs": self.n_obs,
             "with_error": self.with_error,
             "with_pose": self.with_pose,
-        }
+        } | (
+            ({} if self.pose_points is None else {"pose_points": self.pose_points.tolist()})
+            | ({"with_pose_error": True} if self.with_pose_error else {})
+        )
 
     @classmethod
     def from_config(cls, cfg: dict) -> CornerEncoder:
         """The encoder of a `config()` dict (ServoPolicy checkpoints, type "corners"): strict
         keys and types (no 2.5 points, no "yes" for a flag), sizes bounded."""
-        optional = ("n_points", "n_obs", "with_error", "with_pose")
+        optional = (
+            "n_points",
+            "n_obs",
+            "with_error",
+            "with_pose",
+            "pose_points",
+            "with_pose_error",
+        )
         check_keys(cfg, "corners encoder config", ("type",), optional)
         if "n_points" in cfg:
             check_size("n_points", cfg["n_points"], 1, MAX_POINTS)
         if "n_obs" in cfg:
             check_size("n_obs", cfg["n_obs"], 1, MAX_OBS)
-        for flag in ("with_error", "with_pose"):
+        for flag in ("with_error", "with_pose", "with_pose_error"):
             if flag in cfg and not isinstance(cfg[flag], bool):
                 raise ValueError(f"{flag} must be a bool, got {cfg[flag]!r}")
         return cls(**{k: v for k, v in cfg.items() if k != "type"})
 
     @classmethod
     def for_training(cls, cfg: TrainConfig, n_points: int) -> CornerEncoder:
-        """The online trainer's encoder for a `TrainConfig` (n_obs, with_error, with_pose)."""
+        """The online trainer's encoder for a `TrainConfig` (n_obs, with_error, with_pose, and
+        estimate_pose: PnP against the training board's corners)."""
+        from diffhead.sim.board import as_board
+
         return cls(
-            n_points=n_points, n_obs=cfg.n_obs, with_error=cfg.with_error, with_pose=cfg.with_pose
+            n_points=n_points,
+            n_obs=cfg.n_obs,
+            with_error=cfg.with_error,
+            with_pose=cfg.with_pose,
+            pose_points=as_board(None).corners if cfg.estimate_pose else None,
+            with_pose_error=cfg.with_pose_error,
         )
+
+    def estimate_pose(self, obs: ServoObs) -> ServoObs:
+        """obs with `pose` replaced by the PnP estimate of T_dc from its current (last frame)
+        and desired corners (`diffhead.control.pnp.relative_pose`; identity where unsolved),
+        when this encoder has `pose_points`; obs itself otherwise. Needs OpenCV."""
+        if self.pose_points is None:
+            return obs
+        from diffhead.control.pnp import relative_pose
+
+        pose, _ = relative_pose(
+            obs.current[:, -1], np.asarray(obs.valid), obs.desired, self.pose_points
+        )
+        return replace(obs, pose=pose)
 
     def forward(self, obs: dict[str, torch.Tensor], state: None = None):
         b = obs["current"].shape[0]
@@ -116,6 +191,15 @@ class CornerEncoder(nn.Module):
                 raise ValueError("CornerEncoder(with_pose=True) needs obs['pose'] (B, 4, 4)")
             pose = check_tensor("obs['pose']", obs["pose"], (b, 4, 4))
             parts += [pose[:, :3, 3], pose[:, :3, :2].transpose(1, 2).reshape(b, 6)]
+            if self.with_pose_error:
+                R = pose[:, :3, :3]
+                s = 0.5 * torch.stack(
+                    [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]],
+                    dim=1,
+                )
+                for vec in (pose[:, :3, 3], s):
+                    norm = torch.linalg.vector_norm(vec, dim=1, keepdim=True)
+                    parts += [vec / (norm + ERROR_EPS), torch.log(norm + ERROR_EPS) / LOG_SCALE]
         return torch.cat(parts, dim=1), None
 
     def reset_state(self, state: None, mask: torch.Tensor) -> None:

@@ -4,10 +4,11 @@ Paths: "eager" (ServoPolicy.act), "compiled" (`policy.compile(B)`: the sample-an
 and frozen), "onnx" (`export_onnx` + `OnnxPolicy` in onnxruntime; corner-encoder policies only)
 and, with --aoti, "aoti" (`policy.compile(1, backend="aoti")`, minutes per compile) for the
 policies in AOTI_POLICIES at batch 1.
-Each timed call is an act() that plans a new chunk (see `planning_act_ms`), at batch 1 and 256,
-on fixed Set-A observations; medians over `--reps` calls. Ratios to
-the regression policy of the same family (corner: `regression`; graph: `graphvs`) are taken on
-the same path in this run. One-off costs (compile, export) are reported separately.
+Each timed call is an act() that plans a new chunk (see `planning_act_s`), at batch 1 and 256,
+on fixed Set-A observations; medians over `--reps` calls, timed in `--rounds` rounds that
+visit every policy and path in turn (`interleaved_act_ms`). Ratios to the regression policy of
+the same family (corner: `regression`; graph: `graphvs`) are taken on the same path in this run.
+One-off costs (compile, export) are reported separately.
 
     python benchmarks/inference_latency.py [--reps 300]   # -> results/inference_latency.json
 """
@@ -41,58 +42,73 @@ BATCHES = (1, 256)
 AOTI_POLICIES = ("regression", "diffusionvs")
 
 
-def planning_act_ms(policy, obs, reps: int, warmup: int = 20) -> float:
-    """Median ms of an act() call that plans: with n_act > 1 every env's queue is expired
-    before the call (untimed; a corner policy keeps no other state), with n_act = 1 (the
+def planning_act_s(policy, obs, reps: int) -> list[float]:
+    """Seconds of `reps` act() calls that plan: with n_act > 1 every env's queue is expired
+    before each call (untimed; a corner policy keeps no other state), with n_act = 1 (the
     recurrent graph policies) every call plans anyway and the memory carries on."""
     everyone = np.ones(obs.batch_size, dtype=bool)
-    policy.reset()
     times = []
-    for i in range(warmup + reps):
-        if i and policy.n_act > 1:
+    for _ in range(reps):
+        if policy.n_act > 1:
             policy.reset(everyone)
         t = time.perf_counter()
         policy.act(obs)
         times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times[warmup:])
+    return times
+
+
+def interleaved_act_ms(runners: dict, reps: int, rounds: int, warmup: int = 20) -> dict:
+    """Median ms of a planning act() for each (policy, obs) in `runners`, timed in `rounds`
+    rounds that visit every runner in turn: a slow spell of the machine then lands on every
+    policy and path alike, so the ratios of one run compare like with like."""
+    times = {key: [] for key in runners}
+    for policy, obs in runners.values():
+        policy.reset()
+        planning_act_s(policy, obs, warmup)
+    per_round = max(1, reps // rounds)
+    for _ in range(rounds):
+        for key, (policy, obs) in runners.items():
+            times[key] += planning_act_s(policy, obs, per_round)
+    return {key: 1e3 * statistics.median(t) for key, t in times.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--reps", type=int, default=300)
+    ap.add_argument("--rounds", type=int, default=10, help="interleaved rounds per batch size")
     ap.add_argument("--aoti", action="store_true", help="also time the AOTInductor path")
     args = ap.parse_args()
     torch.set_num_threads(1)
     results, rows, one_off = [], [], {}
     tmp = Path(tempfile.mkdtemp())
     for b in BATCHES:
+        runners = {}
         for name in POLICIES:
-            policy = ServoPolicy.load(name)
-            obs = ServoEnv(b, "A", board=as_board(policy.board), seed=3).reset()
-            reps = args.reps if b == 1 else max(20, args.reps // 10)
-            paths = {"eager": planning_act_ms(policy, obs, reps)}
+            eager = ServoPolicy.load(name)
+            obs = ServoEnv(b, "A", board=as_board(eager.board), seed=3).reset()
+            runners[(name, "eager")] = (eager, obs)
+            compiled = ServoPolicy.load(name)
             t = time.perf_counter()
-            policy.compile(b)
+            compiled.compile(b)
             one_off[f"{name}/compile/{b}"] = time.perf_counter() - t
-            paths["compiled"] = planning_act_ms(policy, obs, reps)
+            runners[(name, "compiled")] = (compiled, obs)
             if args.aoti and b == 1 and name in AOTI_POLICIES:
+                aoti = ServoPolicy.load(name)
                 t = time.perf_counter()
-                policy.compile(b, backend="aoti")
-                one_off[f"{name}/compile-{policy.compiled.backend}/{b}"] = time.perf_counter() - t
-                paths[
-                    policy.compiled.backend
-                    if policy.compiled.backend == "aoti"
-                    else "aoti-fell-back-to-jit"
-                ] = planning_act_ms(policy, obs, reps)
-            policy.compile(None)
-            if policy.encoder.config()["type"] == "corners":
+                aoti.compile(b, backend="aoti")
+                backend = aoti.compiled.backend
+                one_off[f"{name}/compile-{backend}/{b}"] = time.perf_counter() - t
+                path = backend if backend == "aoti" else "aoti-fell-back-to-jit"
+                runners[(name, path)] = (aoti, obs)
+            if eager.encoder.config()["type"] == "corners":
                 t = time.perf_counter()
-                onnx_policy = OnnxPolicy(policy.export_onnx(tmp / f"{name}.onnx"), threads=1)
+                onnx_policy = OnnxPolicy(eager.export_onnx(tmp / f"{name}.onnx"), threads=1)
                 one_off[f"{name}/export/{b}"] = time.perf_counter() - t
-                paths["onnx"] = planning_act_ms(onnx_policy, obs, reps)
-            for path, ms in paths.items():
-                results.append({"policy": name, "batch": b, "path": path, "act_ms": ms})
-                print(results[-1], flush=True)
+                runners[(name, "onnx")] = (onnx_policy, obs)
+        reps = args.reps if b == 1 else max(20, args.reps // 10)
+        for (name, path), ms in interleaved_act_ms(runners, reps, args.rounds).items():
+            results.append({"policy": name, "batch": b, "path": path, "act_ms": ms})
+            print(results[-1], flush=True)
     by = {(r["policy"], r["batch"], r["path"]): r["act_ms"] for r in results}
     for r in results:
         base = by[(POLICIES[r["policy"]], r["batch"], r["path"])]
@@ -112,6 +128,7 @@ def main() -> None:
         "inference_latency",
         {
             "reps_batch1": args.reps,
+            "rounds": args.rounds,
             "aoti": args.aoti,
             "results": results,
             "one_off_s": one_off,

@@ -44,6 +44,8 @@ _ONLINE_ONLY = (
     "head",
     "objective",
     "with_pose",
+    "estimate_pose",
+    "with_pose_error",
     "static",
     "no_error_features",
     "prediction",
@@ -111,6 +113,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     )
     if args.with_pose:
         changes["with_pose"] = True
+    if args.estimate_pose:
+        changes["estimate_pose"] = True
+    if args.with_pose_error:
+        changes["with_pose_error"] = True
     if args.no_error_features:
         changes["with_error"] = False
     if args.prediction:
@@ -353,6 +359,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--head", choices=DECODERS.names("online"))
     t.add_argument("--objective", choices=DIFFUSION_OBJECTIVES)
     t.add_argument("--with-pose", action="store_true", help="append the true relative pose")
+    t.add_argument(
+        "--estimate-pose",
+        action="store_true",
+        help="with --with-pose: the pose PnP estimates from the observed corners, not the true one",
+    )
+    t.add_argument(
+        "--with-pose-error",
+        action="store_true",
+        help="with --with-pose: also the pose error as direction and log-magnitude features",
+    )
     t.add_argument("--static", action="store_true", help="static dataset baseline (Table V)")
     t.add_argument(
         "--no-error-features",

@@ -457,6 +457,31 @@ class DiffusionHead(ActionHead):
                 p.lerp_(q, 1.0 - decay)
         return target
 
+    def training_state(self) -> dict[str, torch.Tensor]:
+        """The training state outside the state dict, as named tensors, for a run's resume
+        checkpoint: the shortcut targets' EMA denoiser ("target.<param>") and its update count
+        ("target_updates"), empty when there is none (not a shortcut head, or no loss yet)."""
+        target = self._sc_target
+        if target is None:
+            return {}
+        out = {f"target.{k}": v.detach().clone() for k, v in target.state_dict().items()}
+        out["target_updates"] = torch.tensor(self._sc_updates)
+        return out
+
+    def load_training_state(self, tensors: dict[str, torch.Tensor]) -> None:
+        """Restore what `training_state` returned (after the weights: loading weights drops
+        the target). An empty dict leaves the target to be rebuilt from the weights."""
+        if not tensors:
+            self.__dict__["_sc_target"] = None
+            return
+        if self.config.objective != "shortcut":
+            raise ValueError(f"a {self.config.objective} head has no training state to load")
+        target = copy.deepcopy(self.denoiser).requires_grad_(False)
+        weights = {k[len("target.") :]: v for k, v in tensors.items() if k.startswith("target.")}
+        target.load_state_dict(weights, strict=True)
+        self.__dict__["_sc_target"] = target
+        self.__dict__["_sc_updates"] = int(tensors["target_updates"])
+
     def _velocity(self, out: torch.Tensor, z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """The velocity a denoiser output means at (z, t): (x_hat - z) / (1 - t) for "data"."""
         return (out - z) / (1 - t) if self.config.prediction == "data" else out

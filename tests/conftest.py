@@ -17,6 +17,7 @@ from diffhead.backbones import CornerEncoder
 from diffhead.heads import DiffusionHead, RegressionHead
 from diffhead.obs import ServoObs
 from diffhead.sim import ServoEnv
+from diffhead.sim.board import as_board
 
 torch.set_num_threads(1)
 
@@ -86,18 +87,20 @@ def blank_obs():
 def tiny_policy():
     """make(objective="flow", horizon=4, n_act=None, with_pose=False, seed=0, **head) -> a
     ServoPolicy of a CornerEncoder and a width-32, depth-1 head (objective "regression": a
-    RegressionHead), built after torch.manual_seed(seed); `head` goes to the DiffusionHead."""
+    RegressionHead), built after torch.manual_seed(seed); `head` goes to the DiffusionHead.
+    with_pose="pnp": the pose the encoder estimates from the corners of the default tag."""
 
     def make(
         objective: str = "flow",
         horizon: int = 4,
         n_act: int | None = None,
-        with_pose: bool = False,
+        with_pose: bool | str = False,
         seed: int = 0,
         **head,
     ) -> ServoPolicy:
         torch.manual_seed(seed)
-        enc = CornerEncoder(with_pose=with_pose)
+        points = as_board(None).corners if with_pose == "pnp" else None
+        enc = CornerEncoder(with_pose=bool(with_pose), pose_points=points)
         if objective == "regression":
             dec = RegressionDecoder(
                 RegressionHead(enc.feature_dim, horizon=horizon, width=32, depth=1, **head)

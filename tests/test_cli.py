@@ -47,6 +47,8 @@ TRAIN_FLAGS = [
     (["--head", "regression"], {"head": "regression"}),
     (["--objective", "ddpm"], {"objective": "ddpm"}),
     (["--with-pose"], {"with_pose": True}),
+    (["--with-pose", "--estimate-pose"], {"with_pose": True, "estimate_pose": True}),
+    (["--with-pose", "--with-pose-error"], {"with_pose": True, "with_pose_error": True}),
     (["--static", "--epochs", "3"], {"static": True, "epochs": 3}),
     (["--no-error-features"], {"with_error": False}),
     (["--prediction", "velocity"], {"prediction": "velocity"}),

@@ -81,3 +81,65 @@ def test_corner_encoder_rejects_nan():
     obs["desired"][1, 2, 0] = float("nan")
     with pytest.raises(ValueError, match="finite"):
         CornerEncoder()(obs)
+
+
+def test_pnp_pose_encoder_reads_the_corners_not_the_privileged_pose():
+    from dataclasses import replace
+
+    import numpy as np
+
+    from diffhead.adapters import RegressionDecoder, ServoPolicy
+    from diffhead.sim import ServoEnv
+    from diffhead.sim.board import as_board
+
+    corners = as_board(None).corners
+    enc = CornerEncoder(with_pose=True, pose_points=corners)
+    assert CornerEncoder.from_config(enc.config()).pose_points.tolist() == corners.tolist()
+    with ServoEnv(num_envs=6, observation="exact", seed=4) as env:
+        exact = env.reset(seed=4)
+    # from exact corners the estimate is the true pose T_dc
+    np.testing.assert_allclose(enc.estimate_pose(exact).pose, exact.pose, atol=1e-9)
+    torch.manual_seed(0)
+    decoder = RegressionDecoder.for_features(enc.feature_dim, horizon=2, width=32, depth=1)
+    policy = ServoPolicy(enc, decoder, n_act=1)
+    wrong = replace(exact, pose=np.tile(np.eye(4), (6, 1, 1)))
+    np.testing.assert_array_equal(policy.act(wrong), policy.act(exact))  # obs.pose is unread
+    plain = ServoPolicy(CornerEncoder(with_pose=True), policy.decoder, n_act=1)
+    assert not np.allclose(plain.act(wrong), plain.act(exact))  # the true-pose encoder reads it
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"pose_points": [[0.0, 0.0, 0.0]] * 4}, "needs with_pose"),
+        ({"with_pose": True, "pose_points": [[0.0, 0.0]] * 4}, "4 finite 3D points"),
+        ({"with_pose": True, "pose_points": "corners"}, "3D points"),
+        ({"with_pose": True, "pose_points": [[0.0] * 3] * 3, "n_points": 3}, "at least 4"),
+    ],
+)
+def test_pnp_pose_encoder_refuses_bad_points(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        CornerEncoder(**kwargs)
+
+
+def test_pose_error_features_are_the_direction_and_log_magnitude_of_t_and_sin_angle_axis():
+    from diffhead.backbones.corners import ERROR_EPS, LOG_SCALE
+    from diffhead.geometry import se3_exp
+
+    twist = torch.tensor([[0.003, -0.004, 0.0, 0.0, 0.0, 0.02], [0.3, 0.1, -0.2, 0.5, -0.4, 0.1]])
+    pose = torch.as_tensor(se3_exp(twist.double().numpy()), dtype=torch.float32)
+    obs = {"current": torch.zeros(2, 1, 4, 2), "desired": torch.zeros(2, 4, 2), "pose": pose}
+    enc = CornerEncoder(with_pose=True, with_pose_error=True)
+    assert CornerEncoder.from_config(enc.config()).with_pose_error
+    raw, _ = CornerEncoder(with_pose=True)(obs)
+    feature, _ = enc(obs)
+    assert feature.shape == (2, raw.shape[1] + 8) == (2, enc.feature_dim)
+    torch.testing.assert_close(feature[:, : raw.shape[1]], raw, rtol=0, atol=0)
+    t, tail = pose[:, :3, 3], feature[:, raw.shape[1] :]
+    torch.testing.assert_close(tail[:, :3], t / (t.norm(dim=1, keepdim=True) + ERROR_EPS))
+    torch.testing.assert_close(tail[:, 3], torch.log(t.norm(dim=1) + ERROR_EPS) / LOG_SCALE)
+    # first env: a pure 0.02 rad turn about z, so s = sin(0.02) z
+    torch.testing.assert_close(tail[0, 4:7], torch.tensor([0.0, 0.0, 1.0]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(tail[0, 7], torch.log(torch.tensor(0.02).sin()) / LOG_SCALE)
+    with pytest.raises(ValueError, match="with_pose_error needs with_pose=True"):
+        CornerEncoder(with_pose_error=True)

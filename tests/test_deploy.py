@@ -17,7 +17,7 @@ pytest.importorskip("onnxruntime")
 
 @pytest.mark.parametrize(
     ("objective", "with_pose"),
-    [("flow", False), ("ddpm", False), ("shortcut", False), ("regression", True)],
+    [("flow", False), ("ddpm", False), ("shortcut", False), ("regression", True), ("flow", "pnp")],
 )
 def test_onnx_policy_gives_the_torch_twists_for_the_same_noise(
     tmp_path, objective, with_pose, rollout, tiny_policy

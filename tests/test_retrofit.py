@@ -55,6 +55,7 @@ def test_retrofit_keeps_every_other_layer_and_the_output_shape():
     for k, (tensor, copy) in before.items():
         assert after[k] is tensor and torch.equal(after[k], copy), k  # bit-identical
     assert isinstance(net.decoder, DiffusionDecoder)
+    assert net.decoder.head.config.objective == "shortcut"  # a new head's default objective
     assert net.decoder.in_features == FEATURE  # read from the old first Linear
     y = net(x)
     assert y.shape == (5, 6) and torch.isfinite(y).all()
@@ -121,7 +122,7 @@ def test_retrofit_errors_name_the_attribute_and_the_objectives():
     with pytest.raises(AttributeError, match="UserServoNet.head"):
         retrofit(UserServoNet(), attr="head")
     for objective in ("regression", "bogus"):
-        with pytest.raises(ValueError, match="flow, ddpm"):
+        with pytest.raises(ValueError, match="flow, ddpm, shortcut"):
             retrofit(UserServoNet(), objective=objective)
 
 

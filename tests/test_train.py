@@ -251,6 +251,8 @@ def test_a_collector_given_diverged_weights_says_so():
         ({"expert_fraction": -0.1}, r"expert_fraction must be in \[0, 1\]"),
         ({"lr": 0.0}, "lr must be > 0"),
         ({"frames": 100, "warmup_frames": 100}, r"warmup_frames must be in \[0, frames\)"),
+        ({"estimate_pose": True}, "estimate_pose applies to with_pose runs only"),
+        ({"with_pose_error": True}, "with_pose_error applies to with_pose runs only"),
     ],
 )
 def test_train_config_errors_name_the_valid_choices(changes, match):
@@ -393,6 +395,7 @@ def test_a_tiny_run_trains_the_recorded_weights_and_log_bit_for_bit(tmp_path, na
 # (measured 14-18x lower than untrained; the mean is dominated by the few feature losses).
 TINY_ONLINE = TrainConfig(
     head="diffusion",
+    objective="flow",
     with_pose=True,
     frames=8192,
     num_envs=256,

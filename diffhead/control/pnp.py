@@ -50,3 +50,24 @@ def board_points(
     T_cb, solved = board_poses(x, valid, corners)
     P_hat = corners @ np.swapaxes(T_cb[:, :3, :3], 1, 2) + T_cb[:, None, :3, 3]
     return np.where(solved[:, None, None], P_hat, 0.0), solved
+
+
+def relative_pose(
+    current: np.ndarray,
+    valid: np.ndarray,
+    desired: np.ndarray,
+    corners: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The current camera's pose in the desired camera's frame, T_dc (B, 4, 4), estimated from
+    the corners of both views alone: `board_poses` of each view, T_dc = T_db T_cb^-1.
+
+    current: (B, N, 2) normalized corners of the current view; valid: (B, N) bool, its
+    detected corners (every goal corner is taken as detected); desired: (B, N, 2) the goal
+    view's; corners: (N, 3) the board's corners in its own frame (metres). Returns T_dc
+    (identity where either view is unsolved) and solved (B,) bool.
+    """
+    T_cb, ok_c = board_poses(current, valid, corners)
+    T_db, ok_d = board_poses(desired, np.ones(valid.shape, dtype=bool), corners)
+    solved = ok_c & ok_d
+    T_dc = T_db @ np.linalg.inv(T_cb)
+    return np.where(solved[:, None, None], T_dc, np.eye(4)), solved

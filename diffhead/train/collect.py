@@ -90,7 +90,8 @@ class Collector:
         frames = []
         for _ in range(steps):
             label = self.env.expert_chunk(self.horizon)
-            frames.append(_frame(self.obs, label))
+            seen = self.obs if self.policy is None else self.policy.observe(self.obs)
+            frames.append(_frame(seen, label))
             twist = label[:, 0].copy()
             if self.policy is not None and not self.by_expert.all():
                 student = self.policy.act(self.obs)

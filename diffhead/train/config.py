@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from diffhead.adapters import DECODERS, ENCODERS
-from diffhead.heads import DIFFUSION_OBJECTIVES, check_prediction
+from diffhead.heads import DIFFUSION_OBJECTIVES, HeadConfig, check_prediction
 from diffhead.sim.observation import check_observation, legacy_observation
 from diffhead.sim.sampling import SAMPLING_SETS
 
@@ -28,14 +28,21 @@ class TrainConfig(RunConfig):
     `observation` is what the student sees while collecting and validating (an observation
     model name, `diffhead.sim.observation`); its labels always come from the true state.
     `sampling`: one set ("A") or several mixed ("ABC": env i draws from the i-th set mod 3).
+    `estimate_pose` (with `with_pose`): the pose input is estimated by PnP from the observed
+    corners of both views and the training board (`CornerEncoder(pose_points=...)`), so the
+    policy reads nothing privileged; otherwise `with_pose` reads the true pose.
+    `with_pose_error` (with `with_pose`): the pose's error decoupled into direction and
+    log-magnitude features too (`CornerEncoder(with_pose_error=True)`).
     `init`: a checkpoint (path or shipped name) of the same architecture to start from
     (fine-tuning; the frame budget counts only this run's frames).
     """
 
     backbone: str = "corners"
     head: str = "diffusion"
-    objective: str = "flow"
+    objective: str = HeadConfig.objective
     with_pose: bool = False
+    estimate_pose: bool = False
+    with_pose_error: bool = False
     with_error: bool = True
     prediction: str | None = None
     static: bool = False
@@ -108,6 +115,9 @@ class TrainConfig(RunConfig):
                 f"several mixed, e.g. 'ABC'), got {self.sampling!r}"
             )
         check_observation(self.observation)
+        for flag in ("estimate_pose", "with_pose_error"):
+            if getattr(self, flag) and not self.with_pose:
+                raise ValueError(f"{flag} applies to with_pose runs only")
         if self.init is not None and not self.init:
             raise ValueError(f"init must be a checkpoint path or name, got {self.init!r}")
 

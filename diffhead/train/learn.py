@@ -102,8 +102,15 @@ class Learner:
         for i, state in self.optimizer.state_dict()["state"].items():
             for name, value in state.items():
                 out[f"opt.{i}.{name}"] = torch.as_tensor(value)
+        for name, module in self._with_training_state():
+            out.update({f"train.{name}.{k}": v for k, v in module.training_state().items()})
         out["updates"] = torch.tensor(self.updates)
         return out
+
+    def _with_training_state(self) -> list[tuple[str, nn.Module]]:
+        """The policy's modules that keep training state outside the state dict (the shortcut
+        head's target denoiser), by module name."""
+        return [(n, m) for n, m in self.policy.named_modules() if hasattr(m, "training_state")]
 
     def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         from diffhead.serialization import load_state_dict_strict
@@ -121,4 +128,6 @@ class Learner:
             state.setdefault(int(i), {})[name] = value
         opt["state"] = state
         self.optimizer.load_state_dict(opt)
+        for name, module in self._with_training_state():  # after the weights, which reset it
+            module.load_training_state(part(f"train.{name}."))
         self.updates = int(tensors["updates"])

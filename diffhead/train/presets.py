@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from .config import TrainConfig
 
-_BASE = TrainConfig(frames=600_000, num_envs=128, frames_per_update=32, eval_every=100_000)
+_BASE = TrainConfig(
+    objective="flow", frames=600_000, num_envs=128, frames_per_update=32, eval_every=100_000
+)
 
 PRESETS: dict[str, TrainConfig] = {
     "diffusionvs-exact": _BASE,
@@ -59,9 +61,50 @@ in one stage on `detector` observations for the budget of both stages of `diffus
 shortcut denoiser also reads the step size, so it cannot start from a flow checkpoint). It
 ships if it reaches 90 % at its default 2 steps on 200 validation episodes (seed 1, `detector`)."""
 
+PRESETS["diffusionvs-shortcut-abc"] = PRESETS["diffusionvs-shortcut"].replace(
+    sampling="ABC", init="diffusionvs-shortcut"
+)
+"""The shortcut head fine-tuned on Sets A, B and C mixed (1M frames from `diffusionvs-shortcut`),
+under the `-abc` shipping rule against `diffusionvs-shortcut`."""
+
+
+PRESETS.update(
+    {
+        f"{head}-pnp-abc": PRESETS[f"{head}-pose"].replace(
+            estimate_pose=True, sampling="ABC", frames=1_000_000, init=f"{head}-pose"
+        )
+        for head in ("diffusionvs", "regression")
+    }
+)
+"""Corner policies that read the pose the way `pnp-pbvs` does: PnP on the observed corners of
+both views (`estimate_pose`), on Sets A, B and C mixed, fine-tuned for 1M frames from the
+true-pose policy of their head (`-pose`). For Sets B and C, where the corner-only policies stall
+with a small tag while the true-pose ones do not. Each ships if it beats `diffusionvs-abc` on
+both B and C (validation seed 1, `detector`)."""
+
+
+PNP_SHORTCUT = NOISE_AWARE.replace(
+    objective="shortcut",
+    with_pose=True,
+    estimate_pose=True,
+    with_pose_error=True,
+    sampling="ABC",
+    frames=1_500_000,
+)
+"""The PnP pose with its error decoupled into direction and log-magnitude features
+(`with_pose_error`), a shortcut head, one 1.5M-frame stage on Sets A, B and C under `detector`
+(the input width differs from the `-pose` checkpoints', so it cannot start from them)."""
+PRESETS["diffusionvs-shortcut-pnp-abc"] = PNP_SHORTCUT
+PRESETS["diffusionvs-shortcut-pnp-abc-raw"] = PNP_SHORTCUT.replace(with_pose_error=False)
+"""`-raw` is the ablation without the pose-error features, same recipe otherwise. The one of the
+two that is better on B and C ships if it also beats `diffusionvs-pnp-abc` on both (validation
+seed 1, `detector`)."""
 
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
+    "regression-pnp-abc": "its run is not finished",
+    "diffusionvs-shortcut-pnp-abc": "its run is not finished",
+    "diffusionvs-shortcut-pnp-abc-raw": "its run is not finished",
 }
 """Presets kept to reproduce a comparison whose checkpoint is not shipped, and why."""
 

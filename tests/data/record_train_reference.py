@@ -23,7 +23,15 @@ import torch
 PINS = Path(__file__).with_name("train_reference.json")
 WALL_CLOCK = ("elapsed_s", "frames_per_s")
 
-_NET = {"width": 32, "depth": 1, "horizon": 2, "batch_size": 32, "num_envs": 16}
+# objective "flow": these pins were recorded when flow was the default
+_NET = {
+    "objective": "flow",
+    "width": 32,
+    "depth": 1,
+    "horizon": 2,
+    "batch_size": 32,
+    "num_envs": 16,
+}
 _GRAPH = {"num_envs": 3, "tbptt": 2, "hidden": 16, "warmup": 1, "eval_trials": 2}
 
 REFERENCE_RUNS: dict[str, tuple[str, dict]] = {
