@@ -35,11 +35,12 @@ POLICIES = {  # name: the regression policy it is compared with
     "diffusionvs": "regression",
     "diffusionvs-ddpm": "regression",
     "diffusionvs-shortcut": "regression",
+    "diffusionvs-shortcut-pnp-abc": "regression",
     "graphvs": "graphvs",
     "graphdiffvs": "graphvs",
 }
 BATCHES = (1, 256)
-AOTI_POLICIES = ("regression", "diffusionvs")
+AOTI_POLICIES = ("regression", "diffusionvs-shortcut")
 
 
 def planning_act_s(policy, obs, reps: int) -> list[float]:

@@ -2,8 +2,8 @@
 the same corners, under every observation model, with the cause of every failure.
 
 Set A (and `--sets`), 100 frozen episodes of seed 0, success TE < 1 cm and RE < 1 deg. Rows:
-the shipped noise-aware policies (Set A; `-abc`: Sets A, B, C mixed), their noise-free stage-1
-checkpoints (`-exact`), the
+the shipped noise-aware policies (Set A; `-abc`: Sets A, B, C mixed; `-pnp-`: the pose PnP
+estimates from the corners as an input), their noise-free stage-1 checkpoints (`-exact`), the
 stage-1 diffusion policy replanning every step (`diffusionvs-exact@1`, the n_act ablation),
 and the classical controllers: `pnp-pbvs` / `pnp-hybrid` read only the corners (PnP on the
 current and the goal view), `ibvs-mean` reads the true depth. Columns (Set A): exact corners,
@@ -35,6 +35,11 @@ LEARNED = (
     "diffusionvs-pose",
     "regression-pose",
     "diffusionvs-abc",
+    "diffusionvs-shortcut",
+    "diffusionvs-shortcut-abc",
+    "diffusionvs-pnp-abc",
+    "regression-pnp-abc",
+    "diffusionvs-shortcut-pnp-abc",
     "diffusionvs-exact",
     "regression-exact",
     "diffusionvs-exact@1",

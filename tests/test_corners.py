@@ -99,6 +99,10 @@ def test_pnp_pose_encoder_reads_the_corners_not_the_privileged_pose():
         exact = env.reset(seed=4)
     # from exact corners the estimate is the true pose T_dc
     np.testing.assert_allclose(enc.estimate_pose(exact).pose, exact.pose, atol=1e-9)
+    with ServoEnv(num_envs=6, observation="exact", seed=5) as env:
+        other = env.reset(seed=5)  # other goals: the memo of the goal view must not serve them
+    np.testing.assert_allclose(enc.estimate_pose(other).pose, other.pose, atol=1e-9)
+    np.testing.assert_allclose(enc.estimate_pose(exact).pose, exact.pose, atol=1e-9)
     torch.manual_seed(0)
     decoder = RegressionDecoder.for_features(enc.feature_dim, horizon=2, width=32, depth=1)
     policy = ServoPolicy(enc, decoder, n_act=1)

@@ -57,17 +57,21 @@ def relative_pose(
     valid: np.ndarray,
     desired: np.ndarray,
     corners: np.ndarray,
+    goal: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The current camera's pose in the desired camera's frame, T_dc (B, 4, 4), estimated from
     the corners of both views alone: `board_poses` of each view, T_dc = T_db T_cb^-1.
 
     current: (B, N, 2) normalized corners of the current view; valid: (B, N) bool, its
     detected corners (every goal corner is taken as detected); desired: (B, N, 2) the goal
-    view's; corners: (N, 3) the board's corners in its own frame (metres). Returns T_dc
-    (identity where either view is unsolved) and solved (B,) bool.
+    view's; corners: (N, 3) the board's corners in its own frame (metres); goal: the goal
+    view's `board_poses` when the caller has them already (they change only with the goal),
+    else solved here. Returns T_dc (identity where either view is unsolved) and solved (B,).
     """
     T_cb, ok_c = board_poses(current, valid, corners)
-    T_db, ok_d = board_poses(desired, np.ones(valid.shape, dtype=bool), corners)
+    if goal is None:
+        goal = board_poses(desired, np.ones(valid.shape, dtype=bool), corners)
+    T_db, ok_d = goal
     solved = ok_c & ok_d
     T_dc = T_db @ np.linalg.inv(T_cb)
     return np.where(solved[:, None, None], T_dc, np.eye(4)), solved

@@ -102,9 +102,8 @@ seed 1, `detector`)."""
 
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
-    "regression-pnp-abc": "its run is not finished",
-    "diffusionvs-shortcut-pnp-abc": "its run is not finished",
-    "diffusionvs-shortcut-pnp-abc-raw": "its run is not finished",
+    "diffusionvs-shortcut-pnp-abc-raw": "the ablation without pose-error features: below "
+    "diffusionvs-shortcut-pnp-abc on Sets B and C (validation seed 1)",
 }
 """Presets kept to reproduce a comparison whose checkpoint is not shipped, and why."""
 

@@ -1,0 +1,88 @@
+"""A shipping rule: does a candidate checkpoint beat a reference on every named set?
+
+Both run the same frozen episodes of the validation seed (1, never the tables' seed 0) under
+the same observation model; the candidate passes when its success rate (TE < 1 cm, RE < 1 deg)
+is above the reference's on every set. The failure causes of both are kept, so a decision can
+be read back. The rules themselves are fixed in `diffhead/train/presets.py` before the
+candidate is evaluated on seed 0.
+
+    .venv/bin/python benchmarks/shipping_rule.py runs/v03/diffusionvs-pnp-abc/policy \\
+        --against diffusionvs-abc --sets B C --name rule_diffusionvs-pnp-abc
+        # -> results/rules/rule_diffusionvs-pnp-abc.json
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+from _common import RESULTS, write_result
+
+from diffhead.adapters import ServoPolicy
+from diffhead.bench import episodes, evaluate
+from diffhead.bench.failures import failure_table
+
+
+def validate(checkpoint: str, set_name: str, trials: int, seed: int, observation: str) -> dict:
+    """SR and failure causes of one checkpoint on one set."""
+    report = evaluate(
+        ServoPolicy.load(checkpoint),
+        set_name,
+        trials=trials,
+        seed=seed,
+        observation=observation,
+        traces=trials,
+        progress=False,
+    )
+    return {
+        "sr": report.sr,
+        "feature_losses": report.feature_losses,
+        "failures": failure_table(report, episodes(set_name, trials, seed)),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("candidate", help="checkpoint path or shipped name")
+    ap.add_argument("--against", required=True, help="the reference checkpoint")
+    ap.add_argument("--sets", nargs="+", default=["B", "C"])
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1, help="a validation seed, never 0")
+    ap.add_argument("--observation", default="detector")
+    ap.add_argument("--name", required=True)
+    args = ap.parse_args()
+    if args.seed == 0:
+        raise SystemExit("seed 0 is the evaluation seed: a shipping rule runs on validation seeds")
+    torch.set_num_threads(1)
+    results = {
+        who: {s: validate(ckpt, s, args.trials, args.seed, args.observation) for s in args.sets}
+        for who, ckpt in (("candidate", args.candidate), ("reference", args.against))
+    }
+    passed = all(results["candidate"][s]["sr"] > results["reference"][s]["sr"] for s in args.sets)
+    for s in args.sets:
+        print(
+            f"{s}: candidate {100 * results['candidate'][s]['sr']:.0f} %, "
+            f"reference {100 * results['reference'][s]['sr']:.0f} %"
+        )
+    print("PASSED" if passed else "FAILED")
+    write_result(
+        args.name,
+        {
+            "config": {
+                "candidate": args.candidate,
+                "against": args.against,
+                "sets": args.sets,
+                "trials": args.trials,
+                "seed": args.seed,
+                "observation": args.observation,
+                "criterion": "TE < 1 cm and RE < 1 deg, candidate above reference on every set",
+            },
+            "passed": passed,
+            "results": results,
+        },
+        out=RESULTS / "rules" / f"{args.name}.json",
+    )
+
+
+if __name__ == "__main__":
+    main()
