@@ -217,10 +217,14 @@ class ServoPolicy(nn.Module):
             self._check_compiled(obs.batch_size)
 
     @torch.no_grad()
-    def act(self, obs: ServoObs) -> np.ndarray:
-        """Twists (B, 6) float64 in the camera frame (m/s, rad/s) for a batch of observations."""
+    def act(self, obs: ServoObs, *, observed: bool = False) -> np.ndarray:
+        """Twists (B, 6) float64 in the camera frame (m/s, rad/s) for a batch of observations.
+
+        observed=True: obs is already what `observe` returned for this step (the online
+        collector, which stores it), so a pose estimate is not solved a second time."""
         self._check(obs)
-        obs = self.observe(obs)
+        if not observed:
+            obs = self.observe(obs)
         if self._queue.start(obs.batch_size):
             self._state = None
         x = obs_to_tensors(obs, self._dtype())

@@ -2,9 +2,9 @@
 
 Both run the same frozen episodes of the validation seed (1, never the tables' seed 0) under
 the same observation model; the candidate passes when its success rate (TE < 1 cm, RE < 1 deg)
-is above the reference's on every set. The failure causes of both are kept, so a decision can
-be read back. The rules themselves are fixed in `diffhead/train/presets.py` before the
-candidate is evaluated on seed 0.
+is above the reference's on every set. Each set is one `noise.py` cell, so the failure causes
+of both are kept and a decision can be read back. The rules themselves are fixed in
+`diffhead/train/presets.py` before the candidate is evaluated on seed 0.
 
     .venv/bin/python benchmarks/shipping_rule.py runs/v03/diffusionvs-pnp-abc/policy \\
         --against diffusionvs-abc --sets B C --name rule_diffusionvs-pnp-abc
@@ -17,28 +17,7 @@ import argparse
 
 import torch
 from _common import RESULTS, write_result
-
-from diffhead.adapters import ServoPolicy
-from diffhead.bench import episodes, evaluate
-from diffhead.bench.failures import failure_table
-
-
-def validate(checkpoint: str, set_name: str, trials: int, seed: int, observation: str) -> dict:
-    """SR and failure causes of one checkpoint on one set."""
-    report = evaluate(
-        ServoPolicy.load(checkpoint),
-        set_name,
-        trials=trials,
-        seed=seed,
-        observation=observation,
-        traces=trials,
-        progress=False,
-    )
-    return {
-        "sr": report.sr,
-        "feature_losses": report.feature_losses,
-        "failures": failure_table(report, episodes(set_name, trials, seed)),
-    }
+from noise import cell
 
 
 def main() -> None:
@@ -55,7 +34,7 @@ def main() -> None:
         raise SystemExit("seed 0 is the evaluation seed: a shipping rule runs on validation seeds")
     torch.set_num_threads(1)
     results = {
-        who: {s: validate(ckpt, s, args.trials, args.seed, args.observation) for s in args.sets}
+        who: {s: cell(ckpt, s, args.observation, args.trials, args.seed) for s in args.sets}
         for who, ckpt in (("candidate", args.candidate), ("reference", args.against))
     }
     passed = all(results["candidate"][s]["sr"] > results["reference"][s]["sr"] for s in args.sets)

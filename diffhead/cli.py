@@ -110,19 +110,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         observation=args.observation,
         n_obs=args.n_obs,
         warmup_frames=args.warmup_frames,
+        prediction=args.prediction,
+        with_pose=args.with_pose,  # the switches below are None unless given (default=None)
+        estimate_pose=args.estimate_pose,
+        with_pose_error=args.with_pose_error,
+        static=args.static,
     )
-    if args.with_pose:
-        changes["with_pose"] = True
-    if args.estimate_pose:
-        changes["estimate_pose"] = True
-    if args.with_pose_error:
-        changes["with_pose_error"] = True
     if args.no_error_features:
         changes["with_error"] = False
-    if args.prediction:
-        changes["prediction"] = args.prediction
-    if args.static:
-        changes["static"] = True
     final = {k: changes.get(k, getattr(cfg, k)) for k in ("static", "head", "frames")}
     if args.epochs is not None and not final["static"]:
         raise ValueError("--epochs applies to --static runs only (online runs count --frames)")
@@ -358,18 +353,25 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--teacher", choices=TEACHERS, help=argparse.SUPPRESS)
     t.add_argument("--head", choices=DECODERS.names("online"))
     t.add_argument("--objective", choices=DIFFUSION_OBJECTIVES)
-    t.add_argument("--with-pose", action="store_true", help="append the true relative pose")
+    # config switches: None unless given, so `_given` passes on only the ones on the line
+    t.add_argument(
+        "--with-pose", action="store_true", default=None, help="append the true relative pose"
+    )
     t.add_argument(
         "--estimate-pose",
         action="store_true",
+        default=None,
         help="with --with-pose: the pose PnP estimates from the observed corners, not the true one",
     )
     t.add_argument(
         "--with-pose-error",
         action="store_true",
+        default=None,
         help="with --with-pose: also the pose error as direction and log-magnitude features",
     )
-    t.add_argument("--static", action="store_true", help="static dataset baseline (Table V)")
+    t.add_argument(
+        "--static", action="store_true", default=None, help="static dataset baseline (Table V)"
+    )
     t.add_argument(
         "--no-error-features",
         action="store_true",

@@ -108,6 +108,8 @@ def test_pnp_pose_encoder_reads_the_corners_not_the_privileged_pose():
     policy = ServoPolicy(enc, decoder, n_act=1)
     wrong = replace(exact, pose=np.tile(np.eye(4), (6, 1, 1)))
     np.testing.assert_array_equal(policy.act(wrong), policy.act(exact))  # obs.pose is unread
+    seen = policy.observe(exact)  # what the collector stores and hands back
+    np.testing.assert_array_equal(policy.act(seen, observed=True), policy.act(exact))
     plain = ServoPolicy(CornerEncoder(with_pose=True), policy.decoder, n_act=1)
     assert not np.allclose(plain.act(wrong), plain.act(exact))  # the true-pose encoder reads it
 

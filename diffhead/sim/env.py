@@ -239,18 +239,19 @@ class ServoEnv:
         moved = self._T_wc @ se3_exp(twist * self.dt)
         T_wc = np.where(active[:, None, None], moved, self._T_wc)
         P = self._camera.to_camera(self._corners, T_wc)
-        visible = in_view(P, self._camera).all(axis=-1)
         lost_run, feature_loss = self._lost_run, self._feature_loss
         idx = np.flatnonzero(active)
         frame, ok = self._hist[:, -1].copy(), self._valid.copy()
         frame[idx], ok[idx] = self.observation.observe(
             idx, T_wc[idx], P[idx], self._rng, goal=False
         )
-        if self.observation.can_miss:
+        if self.observation.can_miss:  # what it detects is not all that is in view
+            visible = in_view(P, self._camera).all(axis=-1)
             lost_frame = ~(ok & self._desired_ok).all(axis=-1)
             lost_run = np.where(active, np.where(lost_frame, lost_run + 1, 0), lost_run)
             feature_loss = feature_loss | (active & (lost_run >= self.max_lost_frames))
-        else:
+        else:  # a model that never misses reports `in_view` as its `ok` (active rows count)
+            visible = ok.all(axis=-1)
             feature_loss = feature_loss | (active & ~visible)
         hist = np.concatenate([self._hist[:, 1:], frame[:, None]], axis=1)
         te, re = pose_errors(T_wc, self._T_wd)

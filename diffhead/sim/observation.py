@@ -51,7 +51,9 @@ class ObservationModel:
     `observe(idx, T_wc, P, rng, goal)` returns normalized corners x (k, N, 2) (zeros where not
     observed) and ok (k, N) bool for the k envs `idx` of the batch at poses T_wc (k, 4, 4) with
     true camera-frame corners P (k, N, 3). `can_miss` says whether a corner inside the image can
-    still go undetected (the world then counts consecutive lost frames as a feature loss).
+    still go undetected (the world then counts consecutive lost frames as a feature loss); a
+    model that cannot miss reports ok = `visibility.in_view`, which the world then reads as
+    the in-view test of its step.
     """
 
     can_miss = False

@@ -44,8 +44,9 @@ class Collector:
 
     Args:
         env: a `ServoEnv` (any batched world with the same reset/step/expert_chunk interface).
-        policy: the student (`reset(mask)`, `act(obs)`); a `ServoPolicy` copy for online
-            training, or None to let the expert drive every env (static datasets).
+        policy: the student, a `ServoPolicy` copy for online training (each frame is stored
+            as its `observe` gives it, which `act(..., observed=True)` then reads), or None
+            to let the expert drive every env (static datasets).
         horizon: H, length of the expert twist chunk stored with each frame.
         expert_fraction: probability that a new episode is driven by the expert rather than the
             student (keeps expert-quality states near the goal in the buffer early on).
@@ -94,7 +95,7 @@ class Collector:
             frames.append(_frame(seen, label))
             twist = label[:, 0].copy()
             if self.policy is not None and not self.by_expert.all():
-                student = self.policy.act(self.obs)
+                student = self.policy.act(seen, observed=True)
                 twist[~self.by_expert] = student[~self.by_expert]
             self.obs, _, restart = self.rollout.step(twist)
             if self.policy is not None and restart.any():
