@@ -1,9 +1,14 @@
-"""The sample-and-decode step of a policy as one fixed graph, and its compiled form.
+"""The planning step of a policy as one fixed graph, and its compiled form.
 
 `PlanGraph` is what a decoder does per plan, with the sampler loop unrolled for the configured
 steps and the initial noise an input:
 
     feature (B, F), noise (B, H*D) ~ N(0, I)  ->  twist chunk (B, H, 6)
+
+and `ActGraph` puts a stateless corner encoder in front of it, so a whole plan is one graph
+from the observation tensors:
+
+    current (B, T, N, 2), desired (B, N, 2) [, pose (B, 4, 4)], noise  ->  twist chunk
 
 so the same function can be traced (`ServoPolicy.compile`) or exported (`export_onnx`), and a
 run is reproducible from its noise. The eager path draws that noise from the same generator in
@@ -30,6 +35,17 @@ from diffhead.samplers import SAMPLERS
 from .decoders import HeadDecoder
 
 BACKENDS = ("jit", "aoti")
+
+
+def act_inputs(encoder: nn.Module) -> tuple[str, ...] | None:
+    """The observation tensors an `ActGraph` of this encoder reads, in order, or None when the
+    encoder cannot be part of a fixed graph (anything but the stateless corner encoder: a
+    recurrent encoder's state and clustering are not one graph)."""
+    from diffhead.backbones.corners import CornerEncoder
+
+    if not isinstance(encoder, CornerEncoder):
+        return None
+    return ("current", "desired") + (("pose",) if encoder.with_pose else ())
 
 
 class PlanGraph(nn.Module):
@@ -71,38 +87,73 @@ class PlanGraph(nn.Module):
         return dec.codec.decode_tensor(dec.head.denoise(feature, z, sampler, steps))
 
 
+class ActGraph(nn.Module):
+    """observation tensors (`act_inputs(policy.encoder)`) + noise -> twist chunk (B, H, 6):
+    a stateless encoder, the PlanGraph of the policy's decoder and the encoder's twist scale."""
+
+    def __init__(self, policy: nn.Module) -> None:
+        super().__init__()
+        self.inputs = act_inputs(policy.encoder)
+        if self.inputs is None:
+            raise ValueError(
+                f"an act graph needs the stateless corner encoder, not "
+                f"{type(policy.encoder).__name__} (recurrent state, clustering)"
+            )
+        self.encoder, self.plan = policy.encoder, PlanGraph(policy.decoder)
+
+    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
+        obs = dict(zip(self.inputs, tensors, strict=False))
+        feature, _ = self.encoder(obs, None)
+        return self.plan(feature, tensors[-1]) * self.encoder.twist_scale(obs)[:, None, :]
+
+    def example(self, batch_size: int, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
+        """Inputs of the graph's shapes for tracing: zero corners, identity poses, zero noise."""
+        enc, b = self.encoder, batch_size
+        shapes = {"current": (b, enc.n_obs, enc.n_points, 2), "desired": (b, enc.n_points, 2)}
+        tensors = [
+            torch.eye(4, dtype=dtype).expand(b, 4, 4).contiguous()
+            if name == "pose"
+            else torch.zeros(shapes[name], dtype=dtype)
+            for name in self.inputs
+        ]
+        return (*tensors, torch.zeros(b, self.plan.noise_dim, dtype=dtype))
+
+
 @dataclass
 class CompiledPlan:
     """A traced PlanGraph for one batch size and dtype (held by a ServoPolicy, not a module of
     it, so it never enters the state dict).
 
     Attributes:
-        graph: the compiled callable (feature, noise) -> chunk (batch_size, H, 6).
+        graph: the compiled callable (*inputs, noise) -> chunk (batch_size, H, 6).
         backend: how it was compiled: "jit" (torch.jit.trace, freeze, optimize) or "aoti"
             (AOTInductor with freezing and max-autotune; the backend asked for may differ,
             see `compile_plan`).
         batch_size, dtype: the only input batch size and dtype it accepts.
         plan: the decoder's (sampler, steps, temperature) it was built for.
         noise_dim: width of the noise input (0: deterministic decoder).
-        feature_dim: F.
+        inputs: the observation tensors the graph reads before the noise (an ActGraph, the
+            encoder compiled in), or () when its first input is the encoder's feature (B, F)
+            (a PlanGraph behind a recurrent encoder, which runs eagerly).
     """
 
-    graph: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    graph: Callable[..., torch.Tensor]
     backend: str
     batch_size: int
     dtype: torch.dtype
     plan: tuple
     noise_dim: int
-    feature_dim: int
+    inputs: tuple[str, ...] = ()
 
-    def __call__(self, feature: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        return self.graph(feature, noise)
+    def __call__(self, *tensors: torch.Tensor) -> torch.Tensor:
+        return self.graph(*tensors)
 
 
 def compile_plan(
-    decoder: nn.Module, feature_dim: int, batch_size: int, dtype: torch.dtype, backend: str = "jit"
+    policy: nn.Module, batch_size: int, dtype: torch.dtype, backend: str = "jit"
 ) -> CompiledPlan:
-    """Compile the decoder's PlanGraph for inputs of exactly (batch_size, dtype).
+    """Compile a policy's planning step for inputs of exactly (batch_size, dtype): its ActGraph
+    (encoder included) when `act_inputs` allows, else its decoder's PlanGraph.
 
     "jit": torch.jit.trace + freeze + optimize_for_inference (about a second). "aoti":
     torch.export + AOTInductor with freezing and max-autotune, compiled to a shared library by
@@ -114,9 +165,15 @@ def compile_plan(
         raise ValueError(f"unknown compile backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
-    graph = PlanGraph(decoder).eval()
-    feature = torch.zeros(batch_size, feature_dim, dtype=dtype)
-    noise = torch.zeros(batch_size, graph.noise_dim, dtype=dtype)
+    if act_inputs(policy.encoder) is None:
+        graph = PlanGraph(policy.decoder.eval()).eval()
+        feature = torch.zeros(batch_size, int(policy.encoder.feature_dim), dtype=dtype)
+        example = (feature, torch.zeros(batch_size, graph.noise_dim, dtype=dtype))
+        plan, inputs = graph, ()
+    else:
+        graph = ActGraph(policy.eval()).eval()
+        example = graph.example(batch_size, dtype)
+        plan, inputs = graph.plan, graph.inputs
     compiler = os.environ.get("CXX", "g++")
     if backend == "aoti" and shutil.which(compiler) is None:
         warnings.warn(
@@ -126,25 +183,23 @@ def compile_plan(
         )
         backend = "jit"
     with torch.no_grad():
-        graph(feature, noise)  # fills the schedule and codec caches outside the trace
-        compiled = (
-            _aoti(graph, feature, noise) if backend == "aoti" else _jit(graph, feature, noise)
-        )
+        graph(*example)  # fills the schedule and codec caches outside the trace
+        compiled = _aoti(graph, example) if backend == "aoti" else _jit(graph, example)
     return CompiledPlan(
-        compiled, backend, batch_size, dtype, graph.plan, graph.noise_dim, feature_dim
+        compiled, backend, batch_size, dtype, plan.plan, plan.noise_dim, tuple(inputs)
     )
 
 
-def _jit(graph: PlanGraph, feature: torch.Tensor, noise: torch.Tensor):
+def _jit(graph: nn.Module, example: tuple[torch.Tensor, ...]):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit.freeze: still the fast path
-        frozen = torch.jit.freeze(torch.jit.trace(graph, (feature, noise)))
+        frozen = torch.jit.freeze(torch.jit.trace(graph, example))
         return torch.jit.optimize_for_inference(frozen)
 
 
-def _aoti(graph: PlanGraph, feature: torch.Tensor, noise: torch.Tensor):
-    program = torch.export.export(graph, (feature, noise))
+def _aoti(graph: nn.Module, example: tuple[torch.Tensor, ...]):
+    program = torch.export.export(graph, example)
     folder = tempfile.mkdtemp(prefix="diffhead-aoti-")
     package = torch._inductor.aoti_compile_and_package(
         program,

@@ -31,7 +31,7 @@ import diffhead
 from diffhead._extras import require
 from diffhead.obs import ServoObs
 
-from .compiled import PlanGraph
+from .compiled import ActGraph, PlanGraph, act_inputs
 
 FORMAT = "diffhead.onnx/1"
 OPSET = 18  # the first opset with a Mish operator
@@ -47,21 +47,7 @@ def weights_sha256(module: nn.Module) -> str:
     return h.hexdigest()
 
 
-class _ActGraph(nn.Module):
-    """observation tensors + noise -> twist chunk (B, H, 6) for a stateless encoder."""
-
-    def __init__(self, policy: nn.Module, inputs: list[str]) -> None:
-        super().__init__()
-        self.encoder, self.plan, self.inputs = policy.encoder, PlanGraph(policy.decoder), inputs
-
-    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
-        obs = dict(zip(self.inputs, tensors, strict=False))
-        noise = tensors[-1]
-        feature, _ = self.encoder(obs, None)
-        return self.plan(feature, noise) * self.encoder.twist_scale(obs)[:, None, :]
-
-
-def _metadata(policy: nn.Module, inputs: list[str], plan: PlanGraph) -> dict[str, str]:
+def _metadata(policy: nn.Module, inputs: tuple[str, ...], plan: PlanGraph) -> dict[str, str]:
     encoder = policy.encoder
     return {
         "diffhead.format": FORMAT,
@@ -69,7 +55,7 @@ def _metadata(policy: nn.Module, inputs: list[str], plan: PlanGraph) -> dict[str
         "diffhead.policy": json.dumps(policy.config(), sort_keys=True),
         "diffhead.plan": json.dumps(list(plan.plan)),
         "diffhead.weights_sha256": weights_sha256(policy),
-        "diffhead.inputs": json.dumps(inputs),
+        "diffhead.inputs": json.dumps(list(inputs)),
         "diffhead.noise_dim": str(plan.noise_dim),
         "diffhead.horizon": str(policy.horizon),
         "diffhead.n_act": str(policy.n_act),
@@ -87,25 +73,15 @@ def export_onnx(policy: nn.Module, path: str | os.PathLike) -> Path:
     Raises ValueError for a recurrent encoder (GraphVS: its state and clustering are not one
     fixed graph) or a sampler that draws noise at every step (DDPM ancestral).
     """
-    from diffhead.backbones.corners import CornerEncoder
-
     onnx = require("onnx")
-    encoder = policy.encoder
-    if not isinstance(encoder, CornerEncoder):
+    inputs = act_inputs(policy.encoder)
+    if inputs is None:
         raise ValueError(
             f"export_onnx supports the stateless corner encoder, not "
-            f"{type(encoder).__name__} (recurrent state, clustering)"
+            f"{type(policy.encoder).__name__} (recurrent state, clustering)"
         )
-    inputs = ["current", "desired"] + (["pose"] if encoder.with_pose else [])
-    graph = _ActGraph(policy.eval(), inputs).eval()
-    dtype, b = policy._dtype(), 2
-    example = [
-        torch.zeros(b, encoder.n_obs, encoder.n_points, 2, dtype=dtype),
-        torch.zeros(b, encoder.n_points, 2, dtype=dtype),
-    ]
-    if encoder.with_pose:
-        example.append(torch.eye(4, dtype=dtype).expand(b, 4, 4).contiguous())
-    example.append(torch.zeros(b, graph.plan.noise_dim, dtype=dtype))
+    graph = ActGraph(policy.eval()).eval()
+    example = graph.example(2, policy._dtype())
     names = [*inputs, "noise"]
     path = Path(path)
     with torch.no_grad(), warnings.catch_warnings():

@@ -227,6 +227,8 @@ class ServoPolicy(nn.Module):
             obs = self.observe(obs)
         if self._queue.start(obs.batch_size):
             self._state = None
+        if self.compiled is not None and self.compiled.inputs:
+            return self._act_compiled(obs)
         x = obs_to_tensors(obs, self._dtype())
         ok = self.encoder.can_act(x["valid"]).numpy()
         need = self._queue.due(ok)
@@ -258,30 +260,31 @@ class ServoPolicy(nn.Module):
             return self._sample_compiled(feature)
         return self.decoder.sample(feature, generator=self.generator)
 
-    # ---- compiled sample-and-decode -------------------------------------------------------
+    # ---- compiled planning -----------------------------------------------------------------
     def compile(self, batch_size: int = 1, backend: str = "jit") -> ServoPolicy:
-        """Replace the decoder's sample-and-decode by a compiled graph for `batch_size` envs.
+        """Replace each plan (encoder, sample and decode) by a compiled graph for `batch_size`
+        envs.
 
-        The graph (`adapters.compiled.PlanGraph`) unrolls the sampler for the decoder's current
-        steps and takes the initial noise as an input; act() draws that noise from the policy's
-        generator exactly as the eager path does, so both give the same twists for the same
-        seed (to float rounding). The compiled policy accepts only observations of
-        `batch_size` envs in the dtype it was built in, and refuses to run after
-        `decoder.sampling` changed (ValueError, never a silent fallback). When only some envs
-        need a plan, their rows are padded to `batch_size` and the rest discarded. The weights
-        are frozen into the graph: compile again after training. `compile(None)` goes back to
-        the eager path. backend: "jit" (torch.jit trace, freeze, optimize: a second) or "aoti"
-        (AOTInductor, minutes, falls back to "jit" with a warning when no C++ compiler is
-        found; `policy.compiled.backend` says which ran). Returns self.
+        The graph (`adapters.compiled.ActGraph`) runs the encoder, the sampler unrolled for the
+        decoder's current steps and the codec, and takes the initial noise as an input; act()
+        draws that noise from the policy's generator exactly as the eager path does, so both
+        give the same twists for the same seed (to float rounding). A recurrent encoder
+        (GraphVS) keeps running eagerly in front of a compiled `PlanGraph` of its decoder.
+        The compiled policy accepts only observations of `batch_size` envs in the dtype it was
+        built in, and refuses to run after `decoder.sampling` changed (ValueError, never a
+        silent fallback). When only some envs need a plan, their rows are padded to
+        `batch_size` and the rest discarded. The weights are frozen into the graph: compile
+        again after training. `compile(None)` goes back to the eager path. backend: "jit"
+        (torch.jit trace, freeze, optimize: a second) or "aoti" (AOTInductor, a minute or
+        more, falls back to "jit" with a warning when no C++ compiler is found;
+        `policy.compiled.backend` says which ran). Returns self.
         """
         if batch_size is None:
             self.compiled = None
             return self
         if backend not in BACKENDS:
             raise ValueError(f"unknown compile backend {backend!r}; valid: {', '.join(BACKENDS)}")
-        self.compiled = compile_plan(
-            self.decoder.eval(), int(self.encoder.feature_dim), batch_size, self._dtype(), backend
-        )
+        self.compiled = compile_plan(self, batch_size, self._dtype(), backend)
         return self
 
     def _check_compiled(self, batch: int) -> None:
@@ -302,6 +305,28 @@ class ServoPolicy(nn.Module):
                 f"decoder.sampling changed since compile() (compiled plan {c.plan}); "
                 "call policy.compile() again"
             )
+
+    def _act_compiled(self, obs: ServoObs) -> np.ndarray:
+        """act() through a compiled ActGraph: the observation rows of the envs due for a plan
+        (padded to the compiled batch) and their noise in, twists out."""
+        c = self.compiled
+        ok = self.encoder.can_act(torch.from_numpy(np.asarray(obs.valid, dtype=bool))).numpy()
+        need = self._queue.due(ok)
+        if need.any():
+            rows = np.flatnonzero(need)
+            n, np_dtype = len(rows), torch.empty(0, dtype=c.dtype).numpy().dtype
+            tensors = [
+                torch.from_numpy(np.ascontiguousarray(np.asarray(getattr(obs, k))[rows], np_dtype))
+                for k in c.inputs
+            ]
+            noise = torch.randn(n, c.noise_dim, generator=self.generator, dtype=c.dtype)
+            if n < c.batch_size:  # a subset of the envs replans: pad to the compiled batch
+                pad = c.batch_size - n
+                tensors = [torch.cat([t, t[:1].expand(pad, *t.shape[1:])]) for t in tensors]
+                noise = torch.cat([noise, noise.new_zeros(pad, c.noise_dim)])
+            chunk = c(*tensors, noise)[:n]
+            self._queue.fill(need, chunk[:, : self.n_act].double().numpy())
+        return self._queue.pop(ok)
 
     def _sample_compiled(self, feature: torch.Tensor) -> torch.Tensor:
         c, n = self.compiled, feature.shape[0]

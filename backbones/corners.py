@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 ERROR_GAIN = 10.0  # e spans about +-1 but most states are within 0.1 of the goal
 ERROR_EPS = 1e-6  # |e| floor in the log (normalized units; 1e-6 is ~0.6 mpx at f = 600 px)
 LOG_SCALE = 5.0  # log(|e| + eps) lies in [-13.8, 0.4]; / 5 keeps it O(1)
+ROTATION_ERRORS = ("angle", "sin")  # the rotation magnitude of `with_pose_error`, default first
 
 
 @register_encoder("corners", trainer="online")
@@ -49,9 +50,16 @@ class CornerEncoder(nn.Module):
             known tag geometry, as a PnP controller does.
         with_pose_error: (with with_pose) also append the pose's error decoupled like the
             corner error: the direction t / |t| and log-magnitude log(|t| + ERROR_EPS) /
-            LOG_SCALE of its translation t, and the same of s = vee(R - R^T) / 2 = sin(angle)
-            * axis for its rotation (8 numbers). Near the goal t and s are millimetres and
-            milliradians, which the raw pose hands the MLP as tiny differences of O(1) inputs.
+            LOG_SCALE of its translation t, and the same of its rotation (8 numbers): the
+            axis and the log of the magnitude `rotation_error` names. Near the goal both are
+            millimetres and milliradians, which the raw pose hands the MLP as tiny differences
+            of O(1) inputs.
+        rotation_error: the rotation magnitude of the pose error: "angle" (default), the angle
+            itself (the rotation vector's norm, in [0, pi]), or "sin", |vee(R - R^T)| / 2 =
+            sin(angle), which folds an angle a above 90 deg onto 180 - a: the two look alike
+            to the network although the twists they call for differ, which is where the
+            policies trained with it lost the tag (relative rotations above 90 deg). "sin"
+            is kept for the checkpoints trained with it (a config without the key).
 
     obs keys: "current" (B, T, N, 2), "desired" (B, N, 2), and "pose" (B, 4, 4) if with_pose.
     feature_dim = 2 N (T + 1) (+ 4 N + 1 with error) (+ 9 with pose) (+ 8 with pose error): 16
@@ -68,6 +76,7 @@ class CornerEncoder(nn.Module):
         with_pose: bool = False,
         pose_points: Sequence[Sequence[float]] | None = None,
         with_pose_error: bool = False,
+        rotation_error: str = ROTATION_ERRORS[0],
     ) -> None:
         super().__init__()
         if n_points < 1 or n_obs < 1:
@@ -77,6 +86,11 @@ class CornerEncoder(nn.Module):
         self.with_pose_error = bool(with_pose_error)
         if self.with_pose_error and not self.with_pose:
             raise ValueError("with_pose_error needs with_pose=True")
+        if rotation_error not in ROTATION_ERRORS:
+            raise ValueError(
+                f"unknown rotation_error {rotation_error!r}; valid: {', '.join(ROTATION_ERRORS)}"
+            )
+        self.rotation_error = rotation_error
         self.pose_points = None
         if pose_points is not None:
             try:
@@ -109,7 +123,7 @@ class CornerEncoder(nn.Module):
             f"n_points={self.n_points}, n_obs={self.n_obs}, with_error={self.with_error}, "
             f"with_pose={self.with_pose}"
             + (", pose=PnP" if self.pose_points is not None else "")
-            + (", with_pose_error=True" if self.with_pose_error else "")
+            + (f", with_pose_error=True ({self.rotation_error})" if self.with_pose_error else "")
         )
 
     def config(self) -> dict:
@@ -121,13 +135,18 @@ class CornerEncoder(nn.Module):
             "with_pose": self.with_pose,
         } | (
             ({} if self.pose_points is None else {"pose_points": self.pose_points.tolist()})
-            | ({"with_pose_error": True} if self.with_pose_error else {})
+            | (
+                {"with_pose_error": True, "rotation_error": self.rotation_error}
+                if self.with_pose_error
+                else {}
+            )
         )
 
     @classmethod
     def from_config(cls, cfg: dict) -> CornerEncoder:
         """The encoder of a `config()` dict (ServoPolicy checkpoints, type "corners"): strict
-        keys and types (no 2.5 points, no "yes" for a flag), sizes bounded."""
+        keys and types (no 2.5 points, no "yes" for a flag), sizes bounded. A pose-error config
+        without "rotation_error" predates the option and means "sin"."""
         optional = (
             "n_points",
             "n_obs",
@@ -135,6 +154,7 @@ class CornerEncoder(nn.Module):
             "with_pose",
             "pose_points",
             "with_pose_error",
+            "rotation_error",
         )
         check_keys(cfg, "corners encoder config", ("type",), optional)
         if "n_points" in cfg:
@@ -144,7 +164,10 @@ class CornerEncoder(nn.Module):
         for flag in ("with_error", "with_pose", "with_pose_error"):
             if flag in cfg and not isinstance(cfg[flag], bool):
                 raise ValueError(f"{flag} must be a bool, got {cfg[flag]!r}")
-        return cls(**{k: v for k, v in cfg.items() if k != "type"})
+        kwargs = {k: v for k, v in cfg.items() if k != "type"}
+        if kwargs.get("with_pose_error"):
+            kwargs.setdefault("rotation_error", "sin")
+        return cls(**kwargs)
 
     @classmethod
     def for_training(cls, cfg: TrainConfig, n_points: int) -> CornerEncoder:
@@ -159,6 +182,7 @@ class CornerEncoder(nn.Module):
             with_pose=cfg.with_pose,
             pose_points=as_board(None).corners if cfg.estimate_pose else None,
             with_pose_error=cfg.with_pose_error,
+            rotation_error=cfg.rotation_error,
         )
 
     def estimate_pose(self, obs: ServoObs) -> ServoObs:
@@ -203,10 +227,20 @@ class CornerEncoder(nn.Module):
                 s = 0.5 * torch.stack(
                     [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]],
                     dim=1,
-                )
-                for vec in (pose[:, :3, 3], s):
-                    norm = torch.linalg.vector_norm(vec, dim=1, keepdim=True)
-                    parts += [vec / (norm + ERROR_EPS), torch.log(norm + ERROR_EPS) / LOG_SCALE]
+                )  # sin(angle) * axis
+                t = pose[:, :3, 3]
+                t_norm = torch.linalg.vector_norm(t, dim=1, keepdim=True)
+                s_norm = torch.linalg.vector_norm(s, dim=1, keepdim=True)
+                angle = s_norm
+                if self.rotation_error == "angle":
+                    cos = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
+                    angle = torch.atan2(s_norm, cos[:, None])
+                parts += [
+                    t / (t_norm + ERROR_EPS),
+                    torch.log(t_norm + ERROR_EPS) / LOG_SCALE,
+                    s / (s_norm + ERROR_EPS),
+                    torch.log(angle + ERROR_EPS) / LOG_SCALE,
+                ]
         return torch.cat(parts, dim=1), None
 
     def reset_state(self, state: None, mask: torch.Tensor) -> None:

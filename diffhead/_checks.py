@@ -11,6 +11,8 @@ def check_tensor(name: str, x: object, shape: Sequence[int | str]) -> torch.Tens
     """Check that `x` is a finite floating torch tensor of `shape` and return it.
 
     `shape` lists one entry per dimension: an int must match exactly, a str (e.g. "B") is free.
+    The finiteness check reads the values, so it is skipped while a graph is traced, compiled
+    or exported (a graph has no data-dependent branch; its caller validated the inputs).
     """
     expected = "(" + ", ".join(str(s) for s in shape) + ")"
     if not isinstance(x, torch.Tensor):
@@ -22,9 +24,13 @@ def check_tensor(name: str, x: object, shape: Sequence[int | str]) -> torch.Tens
         isinstance(s, int) and n != s for n, s in zip(x.shape, shape, strict=True)
     ):
         raise ValueError(f"{name} must have shape {expected}, got {tuple(x.shape)}")
-    if not bool(torch.isfinite(x).all()):
+    if not _in_graph() and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} must be finite, got NaN or inf entries")
     return x
+
+
+def _in_graph() -> bool:
+    return torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.compiler.is_exporting()
 
 
 # Size bounds of the network configs, checked before any tensor is allocated, so that a config

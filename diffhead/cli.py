@@ -46,6 +46,7 @@ _ONLINE_ONLY = (
     "with_pose",
     "estimate_pose",
     "with_pose_error",
+    "rotation_error",
     "static",
     "no_error_features",
     "prediction",
@@ -114,6 +115,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         with_pose=args.with_pose,  # the switches below are None unless given (default=None)
         estimate_pose=args.estimate_pose,
         with_pose_error=args.with_pose_error,
+        rotation_error=args.rotation_error,
         static=args.static,
     )
     if args.no_error_features:
@@ -310,6 +312,7 @@ def _run_flags(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from diffhead.adapters import DECODERS, ENCODERS
+    from diffhead.backbones.corners import ROTATION_ERRORS
     from diffhead.control import CONTROLLERS
     from diffhead.heads import DIFFUSION_OBJECTIVES, FLOW_PREDICTIONS
     from diffhead.sim import BOARD_PRESETS
@@ -368,6 +371,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         default=None,
         help="with --with-pose: also the pose error as direction and log-magnitude features",
+    )
+    t.add_argument(
+        "--rotation-error",
+        choices=ROTATION_ERRORS,
+        default=None,
+        help="with --with-pose-error: the rotation magnitude, the angle (default) or its sine",
     )
     t.add_argument(
         "--static", action="store_true", default=None, help="static dataset baseline (Table V)"

@@ -88,7 +88,8 @@ def tiny_policy():
     """make(objective="flow", horizon=4, n_act=None, with_pose=False, seed=0, **head) -> a
     ServoPolicy of a CornerEncoder and a width-32, depth-1 head (objective "regression": a
     RegressionHead), built after torch.manual_seed(seed); `head` goes to the DiffusionHead.
-    with_pose="pnp": the pose the encoder estimates from the corners of the default tag."""
+    with_pose="pnp": the pose the encoder estimates from the corners of the default tag;
+    "pnp-error": that pose plus its error features (`with_pose_error`, rotation as the angle)."""
 
     def make(
         objective: str = "flow",
@@ -99,8 +100,12 @@ def tiny_policy():
         **head,
     ) -> ServoPolicy:
         torch.manual_seed(seed)
-        points = as_board(None).corners if with_pose == "pnp" else None
-        enc = CornerEncoder(with_pose=bool(with_pose), pose_points=points)
+        pnp = with_pose in ("pnp", "pnp-error")
+        enc = CornerEncoder(
+            with_pose=bool(with_pose),
+            pose_points=as_board(None).corners if pnp else None,
+            with_pose_error=with_pose == "pnp-error",
+        )
         if objective == "regression":
             dec = RegressionDecoder(
                 RegressionHead(enc.feature_dim, horizon=horizon, width=32, depth=1, **head)

@@ -49,6 +49,10 @@ TRAIN_FLAGS = [
     (["--with-pose"], {"with_pose": True}),
     (["--with-pose", "--estimate-pose"], {"with_pose": True, "estimate_pose": True}),
     (["--with-pose", "--with-pose-error"], {"with_pose": True, "with_pose_error": True}),
+    (
+        ["--with-pose", "--with-pose-error", "--rotation-error", "sin"],
+        {"with_pose": True, "with_pose_error": True, "rotation_error": "sin"},
+    ),
     (["--static", "--epochs", "3"], {"static": True, "epochs": 3}),
     (["--no-error-features"], {"with_error": False}),
     (["--prediction", "velocity"], {"prediction": "velocity"}),

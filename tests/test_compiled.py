@@ -17,6 +17,7 @@ from diffhead.adapters import ServoPolicy
         ("shortcut", {}),
         ("regression", {}),
         ("flow", {"temperature": 0.5}),
+        ("shortcut", {"with_pose": "pnp-error"}),  # PnP pose and pose-error features
     ],
 )
 def test_compiled_policy_gives_the_eager_twists_for_the_same_seed(
@@ -81,3 +82,24 @@ def test_aoti_without_a_cxx_compiler_warns_and_says_it_compiled_with_jit(
         policy = tiny_policy(n_act=2).compile(1, backend="aoti")
     assert policy.compiled.backend == "jit"
     assert policy.act(servo_obs(1)).shape == (1, 6)
+
+
+def test_the_act_graph_exports_for_aoti_with_the_encoder_in_it(servo_obs, tiny_policy):
+    # torch.export is AOTInductor's front end: the encoder's input checks must not put a
+    # data-dependent branch in the graph (the AOTInductor compile itself takes a minute)
+    import torch
+
+    from diffhead.adapters.compiled import ActGraph
+
+    policy = tiny_policy("shortcut", n_act=2, with_pose="pnp-error")
+    graph = ActGraph(policy.eval()).eval()
+    example = graph.example(2, torch.float32)
+    with torch.no_grad():
+        graph(*example)  # fills the schedule and codec caches outside the trace, as compile does
+    program = torch.export.export(graph, example)
+    obs = policy.observe(servo_obs(2))
+    inputs = [torch.as_tensor(getattr(obs, k), dtype=torch.float32) for k in graph.inputs]
+    noise = torch.randn(2, graph.plan.noise_dim)
+    with torch.no_grad():
+        got, want = program.module()(*inputs, noise).numpy(), graph(*inputs, noise).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)

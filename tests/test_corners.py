@@ -3,6 +3,7 @@ pose features, and its input checks."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -128,24 +129,45 @@ def test_pnp_pose_encoder_refuses_bad_points(kwargs, match):
         CornerEncoder(**kwargs)
 
 
-def test_pose_error_features_are_the_direction_and_log_magnitude_of_t_and_sin_angle_axis():
+def test_pose_error_features_are_the_direction_and_log_magnitude_of_t_and_rotation():
     from diffhead.backbones.corners import ERROR_EPS, LOG_SCALE
     from diffhead.geometry import se3_exp
 
-    twist = torch.tensor([[0.003, -0.004, 0.0, 0.0, 0.0, 0.02], [0.3, 0.1, -0.2, 0.5, -0.4, 0.1]])
+    # a 0.02 rad turn about z with a small shift, a large move, and 60 / 120 deg turns about x
+    twist = torch.tensor(
+        [
+            [0.003, -0.004, 0.0, 0.0, 0.0, 0.02],
+            [0.3, 0.1, -0.2, 0.5, -0.4, 0.1],
+            [0.1, 0.0, 0.0, np.pi / 3, 0.0, 0.0],
+            [0.1, 0.0, 0.0, 2 * np.pi / 3, 0.0, 0.0],
+        ]
+    )
     pose = torch.as_tensor(se3_exp(twist.double().numpy()), dtype=torch.float32)
-    obs = {"current": torch.zeros(2, 1, 4, 2), "desired": torch.zeros(2, 4, 2), "pose": pose}
-    enc = CornerEncoder(with_pose=True, with_pose_error=True)
-    assert CornerEncoder.from_config(enc.config()).with_pose_error
+    obs = {"current": torch.zeros(4, 1, 4, 2), "desired": torch.zeros(4, 4, 2), "pose": pose}
     raw, _ = CornerEncoder(with_pose=True)(obs)
-    feature, _ = enc(obs)
-    assert feature.shape == (2, raw.shape[1] + 8) == (2, enc.feature_dim)
-    torch.testing.assert_close(feature[:, : raw.shape[1]], raw, rtol=0, atol=0)
-    t, tail = pose[:, :3, 3], feature[:, raw.shape[1] :]
-    torch.testing.assert_close(tail[:, :3], t / (t.norm(dim=1, keepdim=True) + ERROR_EPS))
-    torch.testing.assert_close(tail[:, 3], torch.log(t.norm(dim=1) + ERROR_EPS) / LOG_SCALE)
-    # first env: a pure 0.02 rad turn about z, so s = sin(0.02) z
-    torch.testing.assert_close(tail[0, 4:7], torch.tensor([0.0, 0.0, 1.0]), atol=1e-4, rtol=0)
-    torch.testing.assert_close(tail[0, 7], torch.log(torch.tensor(0.02).sin()) / LOG_SCALE)
+    t = pose[:, :3, 3]
+    angle = twist[:, 3:].norm(dim=1)
+    tails = {}
+    for form, magnitude in (("angle", angle), ("sin", angle.sin())):
+        enc = CornerEncoder(with_pose=True, with_pose_error=True, rotation_error=form)
+        assert CornerEncoder.from_config(enc.config()).rotation_error == form
+        feature, _ = enc(obs)
+        assert feature.shape == (4, raw.shape[1] + 8) == (4, enc.feature_dim)
+        torch.testing.assert_close(feature[:, : raw.shape[1]], raw, rtol=0, atol=0)
+        tail = tails[form] = feature[:, raw.shape[1] :]
+        torch.testing.assert_close(tail[:, :3], t / (t.norm(dim=1, keepdim=True) + ERROR_EPS))
+        torch.testing.assert_close(tail[:, 3], torch.log(t.norm(dim=1) + ERROR_EPS) / LOG_SCALE)
+        axis = twist[:, 3:] / angle[:, None]
+        torch.testing.assert_close(tail[:, 4:7], axis, atol=1e-4, rtol=0)
+        torch.testing.assert_close(tail[:, 7], torch.log(magnitude) / LOG_SCALE, atol=1e-4, rtol=0)
+    # the sine folds 120 deg onto 60 deg, the angle does not
+    torch.testing.assert_close(tails["sin"][2], tails["sin"][3], atol=1e-5, rtol=0)
+    assert (tails["angle"][3, 7] - tails["angle"][2, 7]).item() > 0.1
+    # a checkpoint config written before the option had the sine
+    old = {k: v for k, v in enc.config().items() if k != "rotation_error"}
+    assert CornerEncoder.from_config(old).rotation_error == "sin"
+    assert CornerEncoder().rotation_error == "angle"
     with pytest.raises(ValueError, match="with_pose_error needs with_pose=True"):
         CornerEncoder(with_pose_error=True)
+    with pytest.raises(ValueError, match="unknown rotation_error 'cos'; valid: angle, sin"):
+        CornerEncoder(with_pose=True, with_pose_error=True, rotation_error="cos")

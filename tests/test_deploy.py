@@ -17,7 +17,14 @@ pytest.importorskip("onnxruntime")
 
 @pytest.mark.parametrize(
     ("objective", "with_pose"),
-    [("flow", False), ("ddpm", False), ("shortcut", False), ("regression", True), ("flow", "pnp")],
+    [
+        ("flow", False),
+        ("ddpm", False),
+        ("shortcut", False),
+        ("regression", True),
+        ("flow", "pnp"),
+        ("shortcut", "pnp-error"),
+    ],
 )
 def test_onnx_policy_gives_the_torch_twists_for_the_same_noise(
     tmp_path, objective, with_pose, rollout, tiny_policy

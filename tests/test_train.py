@@ -253,6 +253,7 @@ def test_a_collector_given_diverged_weights_says_so():
         ({"frames": 100, "warmup_frames": 100}, r"warmup_frames must be in \[0, frames\)"),
         ({"estimate_pose": True}, "estimate_pose applies to with_pose runs only"),
         ({"with_pose_error": True}, "with_pose_error applies to with_pose runs only"),
+        ({"rotation_error": "cos"}, "unknown rotation_error 'cos'; valid: angle, sin"),
     ],
 )
 def test_train_config_errors_name_the_valid_choices(changes, match):

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from diffhead.adapters import DECODERS, ENCODERS
+from diffhead.backbones.corners import ROTATION_ERRORS
 from diffhead.heads import DIFFUSION_OBJECTIVES, HeadConfig, check_prediction
 from diffhead.sim.observation import check_observation, legacy_observation
 from diffhead.sim.sampling import SAMPLING_SETS
@@ -32,7 +33,8 @@ class TrainConfig(RunConfig):
     corners of both views and the training board (`CornerEncoder(pose_points=...)`), so the
     policy reads nothing privileged; otherwise `with_pose` reads the true pose.
     `with_pose_error` (with `with_pose`): the pose's error decoupled into direction and
-    log-magnitude features too (`CornerEncoder(with_pose_error=True)`).
+    log-magnitude features too (`CornerEncoder(with_pose_error=True)`), with the rotation's
+    magnitude `rotation_error` ("angle" or "sin", `CornerEncoder`'s rotation_error).
     `init`: a checkpoint (path or shipped name) of the same architecture to start from
     (fine-tuning; the frame budget counts only this run's frames).
     """
@@ -43,6 +45,7 @@ class TrainConfig(RunConfig):
     with_pose: bool = False
     estimate_pose: bool = False
     with_pose_error: bool = False
+    rotation_error: str = ROTATION_ERRORS[0]
     with_error: bool = True
     prediction: str | None = None
     static: bool = False
@@ -115,6 +118,11 @@ class TrainConfig(RunConfig):
                 f"several mixed, e.g. 'ABC'), got {self.sampling!r}"
             )
         check_observation(self.observation)
+        if self.rotation_error not in ROTATION_ERRORS:
+            raise ValueError(
+                f"unknown rotation_error {self.rotation_error!r}; valid: "
+                f"{', '.join(ROTATION_ERRORS)}"
+            )
         for flag in ("estimate_pose", "with_pose_error"):
             if getattr(self, flag) and not self.with_pose:
                 raise ValueError(f"{flag} applies to with_pose runs only")

@@ -88,22 +88,52 @@ PNP_SHORTCUT = NOISE_AWARE.replace(
     with_pose=True,
     estimate_pose=True,
     with_pose_error=True,
+    rotation_error="sin",
     sampling="ABC",
     frames=1_500_000,
 )
 """The PnP pose with its error decoupled into direction and log-magnitude features
 (`with_pose_error`), a shortcut head, one 1.5M-frame stage on Sets A, B and C under `detector`
-(the input width differs from the `-pose` checkpoints', so it cannot start from them)."""
+(the input width differs from the `-pose` checkpoints', so it cannot start from them). Its
+rotation error is the sine of the angle, the option's first form (`CornerEncoder`)."""
 PRESETS["diffusionvs-shortcut-pnp-abc"] = PNP_SHORTCUT
 PRESETS["diffusionvs-shortcut-pnp-abc-raw"] = PNP_SHORTCUT.replace(with_pose_error=False)
 """`-raw` is the ablation without the pose-error features, same recipe otherwise. The one of the
 two that is better on B and C ships if it also beats `diffusionvs-pnp-abc` on both (validation
 seed 1, `detector`)."""
 
+PRESETS["diffusionvs-shortcut-pnp-abc-ft"] = PNP_SHORTCUT.replace(
+    frames=1_000_000, lr=3e-4, init="diffusionvs-shortcut-pnp-abc"
+)
+"""`diffusionvs-shortcut-pnp-abc` fine-tuned for 1M more frames at a third of its learning rate
+(its validation success had levelled off at the end of the 1.5M-frame stage while the rate was
+still decaying). It replaces `diffusionvs-shortcut-pnp-abc` only if it beats it on both B and C on
+300 validation episodes per set (seed 1, `detector`)."""
+
+PRESETS["diffusionvs-shortcut-pnp-angle-abc"] = PNP_SHORTCUT.replace(rotation_error="angle")
+"""`diffusionvs-shortcut-pnp-abc` with the rotation error's magnitude as the angle rather than
+its sine (`CornerEncoder(rotation_error="angle")`), same recipe and budget: the sine folds a
+relative rotation above 90 deg onto its supplement, and every tag loss of the sine policy on
+300 validation episodes per set (seed 2) started above 90 deg. It replaces
+`diffusionvs-shortcut-pnp-abc` only if it beats it on both B and C on 300 validation episodes
+per set (seed 1, `detector`)."""
+
+PRESETS["regression-pnp-angle-abc"] = PRESETS["diffusionvs-shortcut-pnp-angle-abc"].replace(
+    head="regression", objective="flow"
+)
+"""The regression head on the same input, recipe and budget as
+`diffusionvs-shortcut-pnp-angle-abc` (one 1.5M-frame stage), for Table I under the PnP pose;
+`objective` is unused by a regression head. It ships if it beats `regression-pnp-abc` on both
+B and C on 300 validation episodes per set (seed 1, `detector`)."""
+
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
     "diffusionvs-shortcut-pnp-abc-raw": "the ablation without pose-error features: below "
     "diffusionvs-shortcut-pnp-abc on Sets B and C (validation seed 1)",
+    "diffusionvs-shortcut-pnp-abc-ft": "missed its rule: below diffusionvs-shortcut-pnp-abc on "
+    "Sets B and C (96 / 85 % against 97 / 90 %, 300 episodes each, validation seed 1)",
+    "diffusionvs-shortcut-pnp-angle-abc": "PENDING",
+    "regression-pnp-angle-abc": "PENDING",
 }
 """Presets kept to reproduce a comparison whose checkpoint is not shipped, and why."""
 
