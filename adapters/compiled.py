@@ -121,8 +121,8 @@ class ActGraph(nn.Module):
 
 @dataclass
 class CompiledPlan:
-    """A traced PlanGraph for one batch size and dtype (held by a ServoPolicy, not a module of
-    it, so it never enters the state dict).
+    """A traced ActGraph (or PlanGraph) for one batch size and dtype (held by a ServoPolicy, not
+    a module of it, so it never enters the state dict).
 
     Attributes:
         graph: the compiled callable (*inputs, noise) -> chunk (batch_size, H, 6).

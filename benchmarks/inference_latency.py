@@ -1,9 +1,11 @@
 """act() latency of the shipped policies on every inference path, side by side, one thread.
 
-Paths: "eager" (ServoPolicy.act), "compiled" (`policy.compile(B)`: the sample-and-decode traced
-and frozen), "onnx" (`export_onnx` + `OnnxPolicy` in onnxruntime; corner-encoder policies only)
-and, with --aoti, "aoti" (`policy.compile(1, backend="aoti")`, minutes per compile) for the
-policies in AOTI_POLICIES at batch 1.
+Paths: "eager" (ServoPolicy.act), "compiled" (`policy.compile(B)`: the corner encoder, the
+unrolled sampler and the codec traced and frozen as one graph; a graph policy's recurrent
+encoder stays eager in front of its traced sample-and-decode), "onnx" (`export_onnx` +
+`OnnxPolicy` in onnxruntime; corner-encoder policies only) and, with --aoti, "aoti"
+(`policy.compile(1, backend="aoti")`, tens of seconds per compile) for the policies in
+AOTI_POLICIES at batch 1.
 Each timed call is an act() that plans a new chunk (see `planning_act_s`), at batch 1 and 256,
 on fixed Set-A observations; medians over `--reps` calls, timed in `--rounds` rounds that
 visit every policy and path in turn (`interleaved_act_ms`). Ratios to the regression policy of
@@ -11,6 +13,7 @@ the same family (corner: `regression`; graph: `graphvs`) are taken on the same p
 One-off costs (compile, export) are reported separately.
 
     python benchmarks/inference_latency.py [--reps 300]   # -> results/inference_latency.json
+    python benchmarks/inference_latency.py --aoti --name inference_latency_aoti
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ POLICIES = {  # name: the regression policy it is compared with
     "graphdiffvs": "graphvs",
 }
 BATCHES = (1, 256)
-AOTI_POLICIES = ("regression", "diffusionvs-shortcut")
+AOTI_POLICIES = ("regression", "diffusionvs-shortcut", "graphvs", "graphdiffvs")
 
 
 def planning_act_s(policy, obs, reps: int) -> list[float]:
@@ -78,6 +81,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=300)
     ap.add_argument("--rounds", type=int, default=10, help="interleaved rounds per batch size")
     ap.add_argument("--aoti", action="store_true", help="also time the AOTInductor path")
+    ap.add_argument("--name", default="inference_latency", help="result name (results/NAME.json)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     results, rows, one_off = [], [], {}
@@ -126,7 +130,7 @@ def main() -> None:
     table = markdown_table(["policy", "batch", "path", "planning act() ms", "x regression"], rows)
     print(table)
     write_result(
-        "inference_latency",
+        args.name,
         {
             "reps_batch1": args.reps,
             "rounds": args.rounds,
