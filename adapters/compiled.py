@@ -26,6 +26,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -35,6 +36,9 @@ from diffhead.samplers import SAMPLERS
 from .decoders import HeadDecoder
 
 BACKENDS = ("jit", "aoti")
+_NUMPY_DTYPES = {
+    t: torch.empty(0, dtype=t).numpy().dtype for t in (torch.float16, torch.float32, torch.float64)
+}
 
 
 def act_inputs(encoder: nn.Module) -> tuple[str, ...] | None:
@@ -147,6 +151,11 @@ class CompiledPlan:
 
     def __call__(self, *tensors: torch.Tensor) -> torch.Tensor:
         return self.graph(*tensors)
+
+    @property
+    def np_dtype(self) -> np.dtype:
+        """The numpy dtype of the graph's inputs (act() converts observations to it)."""
+        return _NUMPY_DTYPES[self.dtype]
 
 
 def compile_plan(

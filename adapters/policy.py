@@ -310,13 +310,15 @@ class ServoPolicy(nn.Module):
         """act() through a compiled ActGraph: the observation rows of the envs due for a plan
         (padded to the compiled batch) and their noise in, twists out."""
         c = self.compiled
-        ok = self.encoder.can_act(torch.from_numpy(np.asarray(obs.valid, dtype=bool))).numpy()
+        ok = np.asarray(obs.valid, dtype=bool).all(axis=-1)  # the corner encoder's can_act
         need = self._queue.due(ok)
         if need.any():
             rows = np.flatnonzero(need)
-            n, np_dtype = len(rows), torch.empty(0, dtype=c.dtype).numpy().dtype
+            n = len(rows)
             tensors = [
-                torch.from_numpy(np.ascontiguousarray(np.asarray(getattr(obs, k))[rows], np_dtype))
+                torch.from_numpy(
+                    np.ascontiguousarray(np.asarray(getattr(obs, k))[rows], c.np_dtype)
+                )
                 for k in c.inputs
             ]
             noise = torch.randn(n, c.noise_dim, generator=self.generator, dtype=c.dtype)
@@ -338,8 +340,15 @@ class ServoPolicy(nn.Module):
         return c(feature, noise)[:n]
 
     def _dtype(self) -> torch.dtype:
-        p = next(iter(self.decoder.parameters()), None)
-        return torch.float32 if p is None else p.dtype
+        """The dtype of the decoder's weights (float32 for a decoder without any), read off its
+        first parameter, which is found once per decoder object: `.to()`, `.double()` and
+        `load_state_dict` change parameters in place, so the same tensor keeps telling."""
+        decoder = self.decoder
+        probe = self.__dict__.get("_dtype_probe")
+        if probe is None or probe[0] is not decoder:
+            probe = (decoder, next(iter(decoder.parameters()), None))
+            self.__dict__["_dtype_probe"] = probe
+        return torch.float32 if probe[1] is None else probe[1].dtype
 
     def export_onnx(self, path: str | os.PathLike) -> Path:
         """Write this policy (corner encoder + unrolled sampler + codec, the noise an input)

@@ -126,6 +126,15 @@ PRESETS["regression-pnp-angle-abc"] = PRESETS["diffusionvs-shortcut-pnp-angle-ab
 `objective` is unused by a regression head. It ships if it beats `regression-pnp-abc` on both
 B and C on 300 validation episodes per set (seed 1, `detector`)."""
 
+PRESETS["diffusionvs-shortcut-pnp-angle-wide-abc"] = PRESETS[
+    "diffusionvs-shortcut-pnp-angle-abc"
+].replace(width=512)
+"""`diffusionvs-shortcut-pnp-angle-abc` at width 512 (4x the weights per layer), same frames:
+the remaining tag losses of the width-256 policies are near-180 deg starts where the expert's
+small image-keeping turn is what the student misses, a precision question in rare states. It
+replaces `diffusionvs-shortcut-pnp-abc` only if it beats it on both B and C on 300 validation
+episodes per set (seed 1, `detector`)."""
+
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
     "diffusionvs-shortcut-pnp-abc-raw": "the ablation without pose-error features: below "
@@ -135,6 +144,7 @@ NOT_SHIPPED: dict[str, str] = {
     "diffusionvs-shortcut-pnp-angle-abc": "missed its rule: level with "
     "diffusionvs-shortcut-pnp-abc on Set B and below it on C (97 / 89 % against 97 / 90 %, 300 "
     "episodes each, validation seed 1)",
+    "diffusionvs-shortcut-pnp-angle-wide-abc": "PENDING",
     "regression-pnp-angle-abc": "missed its rule: below regression-pnp-abc on Set C (B / C "
     "83 / 66 % against 81 / 69 %, 300 episodes each, validation seed 1)",
 }
