@@ -144,7 +144,9 @@ NOT_SHIPPED: dict[str, str] = {
     "diffusionvs-shortcut-pnp-angle-abc": "missed its rule: level with "
     "diffusionvs-shortcut-pnp-abc on Set B and below it on C (97 / 89 % against 97 / 90 %, 300 "
     "episodes each, validation seed 1)",
-    "diffusionvs-shortcut-pnp-angle-wide-abc": "PENDING",
+    "diffusionvs-shortcut-pnp-angle-wide-abc": "missed its rule: below "
+    "diffusionvs-shortcut-pnp-abc on Sets B and C (96 / 87 % against 97 / 90 %, 300 episodes "
+    "each, validation seed 1)",
     "regression-pnp-angle-abc": "missed its rule: below regression-pnp-abc on Set C (B / C "
     "83 / 66 % against 81 / 69 %, 300 episodes each, validation seed 1)",
 }
