@@ -57,9 +57,10 @@ class CornerEncoder(nn.Module):
         rotation_error: the rotation magnitude of the pose error: "angle" (default), the angle
             itself (the rotation vector's norm, in [0, pi]), or "sin", |vee(R - R^T)| / 2 =
             sin(angle), which folds an angle a above 90 deg onto 180 - a: the two look alike
-            to the network although the twists they call for differ, which is where the
-            policies trained with it lost the tag (relative rotations above 90 deg). "sin"
-            is kept for the checkpoints trained with it (a config without the key).
+            to the network although the twists they call for differ. (The policy trained with
+            the sine lost its tags only on rotations above 90 deg; trained the same way, the
+            angle form did as well but no better: README.) "sin" is kept for the checkpoints
+            trained with it (a config without the key).
 
     obs keys: "current" (B, T, N, 2), "desired" (B, N, 2), and "pose" (B, 4, 4) if with_pose.
     feature_dim = 2 N (T + 1) (+ 4 N + 1 with error) (+ 9 with pose) (+ 8 with pose error): 16

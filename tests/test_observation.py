@@ -212,3 +212,15 @@ def test_pnp_pbvs_solves_a_goal_view_again_only_when_it_changes():
     fresh = make_controller("pnp-pbvs")
     obs = env.reset(mask=np.array([False, True, False]))  # a new goal for env 1 only
     np.testing.assert_array_equal(controller.act(obs), fresh.act(obs))
+
+
+def test_a_config_saved_before_rotation_error_reads_as_the_run_it_was():
+    # a pose-error run saved before the option used the sine; other runs never read it
+    cfg = TrainConfig(with_pose=True, with_pose_error=True, rotation_error="sin")
+    old = cfg.to_dict()
+    del old["rotation_error"]
+    assert TrainConfig.from_dict(old) == cfg
+    plain = TrainConfig()
+    old = plain.to_dict()
+    del old["rotation_error"]
+    assert TrainConfig.from_dict(old).to_dict() == plain.to_dict()  # what resume compares

@@ -276,7 +276,12 @@ class RunBase:
 
     def _resume(self) -> int | None:
         """Restore the last committed checkpoint; returns its frame count (None: fresh run)."""
-        state = self.folder.load(self.learner, self.cfg.to_dict(), self.buffer)
+        state = self.folder.load(
+            self.learner,
+            self.cfg.to_dict(),
+            self.buffer,
+            normalize=lambda saved: type(self.cfg).from_dict(saved).to_dict(),
+        )
         if state is None:
             return None
         self.frames, self.rows = int(state["frames"]), list(state["rows"])

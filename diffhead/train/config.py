@@ -139,8 +139,11 @@ class TrainConfig(RunConfig):
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         """Strict, as every config; a run saved before observation models existed recorded
-        `pixel_noise` (std px, current corners only), read as the model that reproduces it."""
+        `pixel_noise` (std px, current corners only), read as the model that reproduces it,
+        and a pose-error run saved before `rotation_error` existed used the sine."""
         if "pixel_noise" in d:
             d = dict(d)
             d.setdefault("observation", legacy_observation(d.pop("pixel_noise")))
+        if isinstance(d, dict) and d.get("with_pose_error") and "rotation_error" not in d:
+            d = {**d, "rotation_error": "sin"}
         return super().from_dict(d)

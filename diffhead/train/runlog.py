@@ -29,6 +29,7 @@ import os
 import re
 import shutil
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -162,12 +163,18 @@ class RunFolder:
         return folder
 
     def load(
-        self, learner: Learner, config: dict, buffer: ReplayBuffer | None = None
+        self,
+        learner: Learner,
+        config: dict,
+        buffer: ReplayBuffer | None = None,
+        normalize: Callable[[dict], dict] | None = None,
     ) -> dict | None:
         """Restore the last committed checkpoint into `learner` (and `buffer`); returns its
         state, or None (with a warning when the folder holds an earlier run's files) when
         there is nothing to resume. A checkpoint of another config, one whose files do not
-        match its manifest, or one without the buffer the run needs is refused (ValueError)."""
+        match its manifest, or one without the buffer the run needs is refused (ValueError).
+        `normalize` maps the saved config to today's form before the comparison (fields added
+        since, with the values the saved run had), so an older run folder still resumes."""
         current = self._current()
         if current is None:
             if (self.resume / "learner.json").is_file():
@@ -194,7 +201,13 @@ class RunFolder:
             )
         files = self._verify(folder)
         tensors, state = load_checkpoint(folder / "learner")
-        if state.get("config") != config:
+        saved = state.get("config")
+        if normalize is not None and isinstance(saved, dict):
+            try:
+                saved = normalize(saved)
+            except ValueError:
+                pass  # not a config of this kind: refused below as another config
+        if saved != config:
             raise ValueError(
                 f"{folder} belongs to a run with another config; use a new --out "
                 "folder or the same config"
