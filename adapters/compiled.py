@@ -36,9 +36,7 @@ from diffhead.samplers import SAMPLERS
 from .decoders import HeadDecoder
 
 BACKENDS = ("jit", "aoti")
-_NUMPY_DTYPES = {
-    t: torch.empty(0, dtype=t).numpy().dtype for t in (torch.float16, torch.float32, torch.float64)
-}
+_NUMPY_DTYPES = {torch.float16: np.float16, torch.float32: np.float32, torch.float64: np.float64}
 
 
 def act_inputs(encoder: nn.Module) -> tuple[str, ...] | None:
@@ -50,6 +48,14 @@ def act_inputs(encoder: nn.Module) -> tuple[str, ...] | None:
     if not isinstance(encoder, CornerEncoder):
         return None
     return ("current", "desired") + (("pose",) if encoder.with_pose else ())
+
+
+def graph_inputs(obs, rows: np.ndarray, inputs: tuple[str, ...], dtype: torch.dtype) -> list:
+    """The arrays an ActGraph reads for the envs `rows` (k,) of a ServoObs: each named field's
+    rows, contiguous, in the numpy form of `dtype` (the compiled and the ONNX act() feed these;
+    the noise comes after them)."""
+    np_dtype = _NUMPY_DTYPES[dtype]
+    return [np.ascontiguousarray(np.asarray(getattr(obs, k))[rows], np_dtype) for k in inputs]
 
 
 class PlanGraph(nn.Module):
@@ -100,7 +106,7 @@ class ActGraph(nn.Module):
         self.inputs = act_inputs(policy.encoder)
         if self.inputs is None:
             raise ValueError(
-                f"an act graph needs the stateless corner encoder, not "
+                f"an act graph (compile, export_onnx) needs the stateless corner encoder, not "
                 f"{type(policy.encoder).__name__} (recurrent state, clustering)"
             )
         self.encoder, self.plan = policy.encoder, PlanGraph(policy.decoder)
@@ -151,11 +157,6 @@ class CompiledPlan:
 
     def __call__(self, *tensors: torch.Tensor) -> torch.Tensor:
         return self.graph(*tensors)
-
-    @property
-    def np_dtype(self) -> np.dtype:
-        """The numpy dtype of the graph's inputs (act() converts observations to it)."""
-        return _NUMPY_DTYPES[self.dtype]
 
 
 def compile_plan(

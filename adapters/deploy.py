@@ -31,7 +31,7 @@ import diffhead
 from diffhead._extras import require
 from diffhead.obs import ServoObs
 
-from .compiled import ActGraph, PlanGraph, act_inputs
+from .compiled import ActGraph, PlanGraph, graph_inputs
 
 FORMAT = "diffhead.onnx/1"
 OPSET = 18  # the first opset with a Mish operator
@@ -74,13 +74,8 @@ def export_onnx(policy: nn.Module, path: str | os.PathLike) -> Path:
     fixed graph) or a sampler that draws noise at every step (DDPM ancestral).
     """
     onnx = require("onnx")
-    inputs = act_inputs(policy.encoder)
-    if inputs is None:
-        raise ValueError(
-            f"export_onnx supports the stateless corner encoder, not "
-            f"{type(policy.encoder).__name__} (recurrent state, clustering)"
-        )
-    graph = ActGraph(policy.eval()).eval()
+    graph = ActGraph(policy.eval()).eval()  # ValueError for a recurrent encoder
+    inputs = graph.inputs
     example = graph.example(2, policy._dtype())
     names = [*inputs, "noise"]
     path = Path(path)
@@ -137,7 +132,6 @@ class OnnxPolicy:
         self.n_obs, self.n_points = int(meta["diffhead.n_obs"]), int(meta["diffhead.n_points"])
         self.seed = int(meta["diffhead.seed"])
         self.dtype = getattr(torch, meta["diffhead.dtype"])
-        self._np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
         from diffhead.backbones.corners import CornerEncoder
 
         encoder = json.loads(meta["diffhead.policy"])["encoder"]
@@ -190,10 +184,8 @@ class OnnxPolicy:
         need = self._queue.due(ok)
         if need.any():
             rows = np.flatnonzero(need)
-            feed = {
-                k: np.ascontiguousarray(np.asarray(getattr(obs, k))[rows], dtype=self._np_dtype)
-                for k in self.inputs
-            }
+            arrays = graph_inputs(obs, rows, self.inputs, self.dtype)
+            feed = dict(zip(self.inputs, arrays, strict=True))
             if self.noise_dim:  # a deterministic decoder's graph has no noise input
                 noise = torch.randn(
                     len(rows), self.noise_dim, generator=self.generator, dtype=self.dtype

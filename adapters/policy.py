@@ -26,7 +26,7 @@ from diffhead.serialization import (
     save_checkpoint,
 )
 
-from .compiled import BACKENDS, CompiledPlan, compile_plan
+from .compiled import BACKENDS, CompiledPlan, compile_plan, graph_inputs
 
 CHECKPOINT_FORMAT = "diffhead.policy/1"
 _REQUIRED = ("format", "encoder", "decoder", "n_act")  # the keys of a policy config
@@ -315,12 +315,7 @@ class ServoPolicy(nn.Module):
         if need.any():
             rows = np.flatnonzero(need)
             n = len(rows)
-            tensors = [
-                torch.from_numpy(
-                    np.ascontiguousarray(np.asarray(getattr(obs, k))[rows], c.np_dtype)
-                )
-                for k in c.inputs
-            ]
+            tensors = [torch.from_numpy(a) for a in graph_inputs(obs, rows, c.inputs, c.dtype)]
             noise = torch.randn(n, c.noise_dim, generator=self.generator, dtype=c.dtype)
             if n < c.batch_size:  # a subset of the envs replans: pad to the compiled batch
                 pad = c.batch_size - n
@@ -340,15 +335,8 @@ class ServoPolicy(nn.Module):
         return c(feature, noise)[:n]
 
     def _dtype(self) -> torch.dtype:
-        """The dtype of the decoder's weights (float32 for a decoder without any), read off its
-        first parameter, which is found once per decoder object: `.to()`, `.double()` and
-        `load_state_dict` change parameters in place, so the same tensor keeps telling."""
-        decoder = self.decoder
-        probe = self.__dict__.get("_dtype_probe")
-        if probe is None or probe[0] is not decoder:
-            probe = (decoder, next(iter(decoder.parameters()), None))
-            self.__dict__["_dtype_probe"] = probe
-        return torch.float32 if probe[1] is None else probe[1].dtype
+        p = next(iter(self.decoder.parameters()), None)
+        return torch.float32 if p is None else p.dtype
 
     def export_onnx(self, path: str | os.PathLike) -> Path:
         """Write this policy (corner encoder + unrolled sampler + codec, the noise an input)
