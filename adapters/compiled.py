@@ -74,6 +74,11 @@ class PlanGraph(nn.Module):
         self.plan: tuple = ()
         self.noise_dim = 0
         if isinstance(decoder, HeadDecoder):
+            if getattr(decoder, "samples", 1) != 1:
+                raise ValueError(
+                    f"a compiled or exported plan draws one sample per row, this decoder "
+                    f"averages {decoder.samples}; set decoder.samples = 1 first"
+                )
             self.plan = decoder.head.resolve(**decoder.sampling)
             if isinstance(decoder.head, DiffusionHead):
                 sampler = self.plan[0]

@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     from diffhead.train import TrainConfig
 
 OUTPUTS = ("chunk", "twist")
+MAX_SAMPLES = 256  # DiffusionDecoder.samples: draws averaged per row (batch B runs B * samples)
 
 
 class HeadDecoder(nn.Module):
@@ -102,7 +103,14 @@ class HeadDecoder(nn.Module):
 
 @register_decoder("diffusion", trainer="online")
 class DiffusionDecoder(HeadDecoder):
-    """A HeadDecoder whose head is a DiffusionHead (flow or DDPM)."""
+    """A HeadDecoder whose head is a DiffusionHead (flow or DDPM).
+
+    `samples` (an override like `sampling`, not saved; default 1): the chunk is the mean of this
+    many decoded draws per row, a Monte-Carlo estimate of the chunk's conditional mean. Where
+    the draws agree it is the draw with less spread; where they split between modes it lies
+    between them, so it trades the head's multimodality for variance. The eager path only:
+    `compile()` and `export_onnx()` run one draw per row and refuse samples > 1.
+    """
 
     kind = "diffusion"
 
@@ -110,6 +118,25 @@ class DiffusionDecoder(HeadDecoder):
         if not isinstance(head, DiffusionHead):
             raise TypeError(f"DiffusionDecoder needs a DiffusionHead, got {type(head).__name__}")
         super().__init__(head, codec, **kw)
+        self._samples = 1
+
+    @property
+    def samples(self) -> int:
+        return self._samples
+
+    @samples.setter
+    def samples(self, k: int) -> None:
+        if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= MAX_SAMPLES:
+            raise ValueError(f"samples must be an int in [1, {MAX_SAMPLES}], got {k!r}")
+        self._samples = k
+
+    def sample(self, feature: torch.Tensor, generator: torch.Generator | None = None):
+        """`HeadDecoder.sample`, averaged over `samples` draws per row: (B, F) -> (B, H, 6)."""
+        k = self._samples
+        if k == 1:
+            return super().sample(feature, generator)
+        draws = super().sample(feature.repeat_interleave(k, 0), generator)
+        return draws.view(feature.shape[0], k, *draws.shape[1:]).mean(1)
 
     @classmethod
     def for_features(cls, in_features: int, **head_kwargs) -> DiffusionDecoder:

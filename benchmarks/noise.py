@@ -50,16 +50,22 @@ OTHER_SETS = ("exact", "detector")
 
 
 def make_policy(name: str):
-    """A row by name: a controller, a shipped checkpoint, or `<checkpoint>@<n_act>`."""
+    """A row by name: a controller, a shipped checkpoint, `<checkpoint>@<n_act>` (its plan
+    executed for n_act steps), `<checkpoint>@steps=<n>` (sampled in n steps) or
+    `<checkpoint>@samples=<k>` (the mean of k draws, `DiffusionDecoder.samples`)."""
     if name in CONTROLLERS:
         return make_controller(name)
-    base, _, n_act = name.partition("@")
+    base, _, option = name.partition("@")
     policy = ServoPolicy.load(base)
-    if n_act:
+    if option.startswith("steps="):
+        policy.decoder.sampling = {"steps": int(option.removeprefix("steps="))}
+    elif option.startswith("samples="):
+        policy.decoder.samples = int(option.removeprefix("samples="))
+    elif option:
         policy = ServoPolicy(
             policy.encoder,
             policy.decoder,
-            n_act=int(n_act),
+            n_act=int(option),
             board=policy.board,
             seed=policy.seed,
             meta=policy.meta,
