@@ -1,7 +1,9 @@
 """Sampling cost vs quality: SR on 100 frozen Set-A episodes and act() latency at batch 1,
 one thread, for flow with 1, 2, 4, 10 Euler steps (the shipped `diffusionvs`, which replans
 every step, on `detector` observations; the 0.1 `diffusionvs-exact`, 4 actions per plan, on
-exact corners), the shortcut head `diffusionvs-shortcut` with 1, 2, 8 steps (`detector`) and
+exact corners), the shortcut head `diffusionvs-shortcut` with 1, 2, 8 steps (`detector`), the
+B / C policy `diffusionvs-shortcut-pnp-abc` with 1 and 8 draws averaged per plan
+(`DiffusionDecoder.samples`, `detector`) and
 DDIM 10 / DDPM 100 (`diffusionvs-ddpm`, exact corners). Latency is
 reported both for an act() call that samples a new chunk and as the mean per control step (a
 chunk serves n_act steps).
@@ -25,6 +27,7 @@ from diffhead.sim import ServoEnv
 SETTINGS = (
     [("diffusionvs", "detector", {"steps": s}) for s in (1, 2, 4, 10)]
     + [("diffusionvs-shortcut", "detector", {"steps": s}) for s in (1, 2, 8)]
+    + [("diffusionvs-shortcut-pnp-abc", "detector", {"samples": k}) for k in (1, 8)]
     + [("diffusionvs-exact", "exact", {"steps": s}) for s in (1, 2, 4, 10)]
     + [
         ("diffusionvs-ddpm", "exact", {"sampler": "ddim", "steps": 10}),
@@ -58,7 +61,9 @@ def main() -> None:
     results, rows = [], []
     for name, observation, sampling in SETTINGS:
         policy = ServoPolicy.load(name)
-        policy.decoder.sampling = dict(sampling)
+        overrides = dict(sampling)
+        policy.decoder.samples = overrides.pop("samples", 1)
+        policy.decoder.sampling = overrides
         r = evaluate(
             policy, "A", trials=args.trials, seed=0, observation=observation, progress=False
         ).summary()

@@ -2,7 +2,9 @@
 
 Both run the same frozen episodes of the validation seed (1, never the tables' seed 0) under
 the same observation model; the candidate passes when its success rate (TE < 1 cm, RE < 1 deg)
-is above the reference's on every set. Each set is one `noise.py` cell, so the failure causes
+is above the reference's on every set (with --at-least: not below it, for a candidate that is
+meant to match the reference at a lower cost). Either may be a `noise.py` row such as
+`<checkpoint>@steps=8`. Each set is one `noise.py` cell, so the failure causes
 of both are kept and a decision can be read back. The rules themselves are fixed in
 `diffhead/train/presets.py` before the candidate is evaluated on seed 0.
 
@@ -28,6 +30,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1, help="a validation seed, never 0")
     ap.add_argument("--observation", default="detector")
+    ap.add_argument("--at-least", action="store_true", help="pass on ties too")
     ap.add_argument("--name", required=True)
     args = ap.parse_args()
     if args.seed == 0:
@@ -37,7 +40,10 @@ def main() -> None:
         who: {s: cell(ckpt, s, args.observation, args.trials, args.seed) for s in args.sets}
         for who, ckpt in (("candidate", args.candidate), ("reference", args.against))
     }
-    passed = all(results["candidate"][s]["sr"] > results["reference"][s]["sr"] for s in args.sets)
+    beats = (lambda c, r: c >= r) if args.at_least else (lambda c, r: c > r)
+    passed = all(
+        beats(results["candidate"][s]["sr"], results["reference"][s]["sr"]) for s in args.sets
+    )
     for s in args.sets:
         print(
             f"{s}: candidate {100 * results['candidate'][s]['sr']:.0f} %, "
@@ -54,7 +60,9 @@ def main() -> None:
                 "trials": args.trials,
                 "seed": args.seed,
                 "observation": args.observation,
-                "criterion": "TE < 1 cm and RE < 1 deg, candidate above reference on every set",
+                "criterion": "TE < 1 cm and RE < 1 deg, candidate "
+                + ("at least the reference" if args.at_least else "above reference")
+                + " on every set",
             },
             "passed": passed,
             "results": results,

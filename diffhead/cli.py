@@ -47,6 +47,7 @@ _ONLINE_ONLY = (
     "estimate_pose",
     "with_pose_error",
     "rotation_error",
+    "hard_turns",
     "static",
     "no_error_features",
     "prediction",
@@ -116,6 +117,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         estimate_pose=args.estimate_pose,
         with_pose_error=args.with_pose_error,
         rotation_error=args.rotation_error,
+        hard_turns=args.hard_turns,
         static=args.static,
     )
     if args.no_error_features:
@@ -377,6 +379,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=ROTATION_ERRORS,
         default=None,
         help="with --with-pose-error: the rotation magnitude, the angle (default) or its sine",
+    )
+    t.add_argument(
+        "--hard-turns",
+        type=float,
+        default=None,
+        metavar="P",
+        help="probability that a training goal is redrawn until turned over 150 deg (default 0)",
     )
     t.add_argument(
         "--static", action="store_true", default=None, help="static dataset baseline (Table V)"

@@ -53,6 +53,7 @@ TRAIN_FLAGS = [
         ["--with-pose", "--with-pose-error", "--rotation-error", "sin"],
         {"with_pose": True, "with_pose_error": True, "rotation_error": "sin"},
     ),
+    (["--hard-turns", "0.25"], {"hard_turns": 0.25}),
     (["--static", "--epochs", "3"], {"static": True, "epochs": 3}),
     (["--no-error-features"], {"with_error": False}),
     (["--prediction", "velocity"], {"prediction": "velocity"}),

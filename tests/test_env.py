@@ -8,6 +8,8 @@ import pytest
 from diffhead.control import DT, MAX_LOST_FRAMES, Expert
 from diffhead.geometry import pose_errors, se3_exp, se3_inv
 from diffhead.sim import ServoEnv, TagBoard
+from diffhead.sim.env import HARD_TURN_DEG
+from diffhead.sim.sampling import SAMPLING_SETS
 
 
 def _env(B=4, **kw):
@@ -109,6 +111,24 @@ def test_reset_seed_and_episodes_reproduce_pairs():
     c.reset(episodes=Pairs)
     np.testing.assert_array_equal(c.T_wc, a.T_wd)
     np.testing.assert_array_equal(c.T_wd, a.T_wc)
+
+
+def test_hard_turns_oversample_goals_turned_past_the_threshold():
+    """hard_turns redraws a share of the goals until turned over HARD_TURN_DEG; at 0 it draws
+    nothing extra, so every seeded run made before it exists gets the same episodes."""
+    plain, _ = _env(B=600, sampling=("A", "B", "C"), seed=5)
+    zero, _ = _env(B=600, sampling=("A", "B", "C"), seed=5, hard_turns=0.0)
+    np.testing.assert_array_equal(plain.T_wd, zero.T_wd)
+    hard, _ = _env(B=600, sampling=("A", "B", "C"), seed=5, hard_turns=0.5)
+    np.testing.assert_array_equal(hard.T_wc, plain.T_wc)  # starts are the sets' own
+    turned = [np.mean(pose_errors(e.T_wc, e.T_wd)[1] > HARD_TURN_DEG) for e in (plain, hard)]
+    assert turned[0] < 0.3 and turned[1] > turned[0] + 0.25  # about 0.5 + 0.5 * natural
+    for k, name in enumerate("ABC"):  # redrawn goals stay in their env's set
+        z, s = hard.T_wd[k::3, 2, 3], SAMPLING_SETS[name]
+        assert np.all((z >= s.h_min) & (z <= s.h_max))
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="hard_turns"):
+            ServoEnv(2, hard_turns=bad)
 
 
 def test_gaussian_observation_is_seeded_and_observe_draws_none():

@@ -254,6 +254,7 @@ def test_a_collector_given_diverged_weights_says_so():
         ({"estimate_pose": True}, "estimate_pose applies to with_pose runs only"),
         ({"with_pose_error": True}, "with_pose_error applies to with_pose runs only"),
         ({"rotation_error": "cos"}, "unknown rotation_error 'cos'; valid: angle, sin"),
+        ({"hard_turns": 1.0}, r"hard_turns must be a probability in \[0, 1\)"),
     ],
 )
 def test_train_config_errors_name_the_valid_choices(changes, match):

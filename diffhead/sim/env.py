@@ -40,6 +40,13 @@ from diffhead.sim.observation import (
 from diffhead.sim.sampling import SamplingSet, get_sampling_set
 from diffhead.sim.visibility import in_view
 
+HARD_TURN_DEG = 150.0
+"""`hard_turns` goals are turned more than this from the start (degrees): the learned policies'
+tag losses on validation episodes all started above 90 deg, most above 150 deg."""
+HARD_TURN_TRIES = 100
+"""Redraws per `hard_turns` goal before it keeps what it has (a pose that cannot be turned
+that far within its set)."""
+
 
 class PosePairs(Protocol):
     """Frozen episodes: anything with start and goal poses T_wc (n, 4, 4)."""
@@ -67,6 +74,11 @@ class ServoEnv:
         pixel_noise, render: deprecated spellings of `legacy_observation(pixel_noise, render)`
             ("gaussian:<px>:0", "rendered:subpix": 0.1's behaviour).
         expert: the law behind `expert()` / `expert_chunk()` (default `Expert()`).
+        hard_turns: for training, the probability that a fresh sampled episode's goal is
+            redrawn (from its env's set) until it is turned more than HARD_TURN_DEG from the
+            start, where the learned policies lose the tag; 0 (default) keeps the sets' own
+            distribution and draws nothing extra from the generator. Frozen episodes are
+            never changed.
     """
 
     def __init__(
@@ -83,6 +95,7 @@ class ServoEnv:
         max_lost_frames: int = MAX_LOST_FRAMES,
         seed: int | None = None,
         expert: Expert | None = None,
+        hard_turns: float = 0.0,
         pixel_noise: float | None = None,
         render: bool | None = None,
     ) -> None:
@@ -97,7 +110,10 @@ class ServoEnv:
             raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
         if not isinstance(max_lost_frames, (int, np.integer)) or max_lost_frames < 1:
             raise ValueError(f"max_lost_frames must be an int >= 1, got {max_lost_frames!r}")
+        if not 0.0 <= hard_turns < 1.0:
+            raise ValueError(f"hard_turns must be a probability in [0, 1), got {hard_turns!r}")
         self.num_envs, self.n_obs = int(num_envs), int(n_obs)
+        self.hard_turns = float(hard_turns)
         mix = sampling if isinstance(sampling, (tuple, list)) else (sampling,)
         if not mix:
             raise ValueError("sampling must name at least one set")
@@ -334,6 +350,15 @@ class ServoEnv:
             rows = np.flatnonzero(self._set_of_env[idx] == k)
             start[rows] = sampling.sample(len(rows), rng, self._board, self._camera)
             goal[rows] = sampling.sample(len(rows), rng, self._board, self._camera)
+        if self.hard_turns:
+            redo = rng.random(len(idx)) < self.hard_turns
+            for _ in range(HARD_TURN_TRIES):  # about 1 in 6 goals of any set is turned that far
+                redo &= pose_errors(start, goal)[1] <= HARD_TURN_DEG
+                if not redo.any():
+                    break
+                for k, sampling in enumerate(self.samplings):
+                    rows = np.flatnonzero(redo & (self._set_of_env[idx] == k))
+                    goal[rows] = sampling.sample(len(rows), rng, self._board, self._camera)
         return start, goal
 
 

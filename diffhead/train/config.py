@@ -37,6 +37,9 @@ class TrainConfig(RunConfig):
     magnitude `rotation_error` ("angle" or "sin", `CornerEncoder`'s rotation_error).
     `init`: a checkpoint (path or shipped name) of the same architecture to start from
     (fine-tuning; the frame budget counts only this run's frames).
+    `hard_turns`: the probability that a training episode's goal is redrawn until it is turned
+    more than 150 deg from the start (`ServoEnv(hard_turns=)`); validation keeps the sets'
+    own distribution.
     """
 
     backbone: str = "corners"
@@ -77,6 +80,7 @@ class TrainConfig(RunConfig):
     eval_seed: int = 1
     checkpoint_every: int = 50_000
     seed: int = 0
+    hard_turns: float = 0.0
 
     POSITIVE_INTS = RunConfig.POSITIVE_INTS + (
         "n_obs",
@@ -123,6 +127,8 @@ class TrainConfig(RunConfig):
                 f"unknown rotation_error {self.rotation_error!r}; valid: "
                 f"{', '.join(ROTATION_ERRORS)}"
             )
+        if not 0.0 <= self.hard_turns < 1.0:
+            raise ValueError(f"hard_turns must be a probability in [0, 1), got {self.hard_turns}")
         for flag in ("estimate_pose", "with_pose_error"):
             if getattr(self, flag) and not self.with_pose:
                 raise ValueError(f"{flag} applies to with_pose runs only")

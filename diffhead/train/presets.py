@@ -135,6 +135,33 @@ small image-keeping turn is what the student misses, a precision question in rar
 replaces `diffusionvs-shortcut-pnp-abc` only if it beats it on both B and C on 300 validation
 episodes per set (seed 1, `detector`)."""
 
+PRESETS["diffusionvs-shortcut-pnp-angle-hist-abc"] = PRESETS[
+    "diffusionvs-shortcut-pnp-angle-abc"
+].replace(n_obs=2)
+"""`diffusionvs-shortcut-pnp-angle-abc` reading the last two frames of corners (`n_obs=2`),
+same recipe and budget: a start near 180 deg from the goal is ambiguous in which way to turn,
+and a one-frame policy that draws fresh noise each step can change its mind between steps; the
+previous frame shows which way the camera is already moving. It replaces
+`diffusionvs-shortcut-pnp-abc` only if it beats it on both B and C on 300 validation episodes
+per set (seed 1, `detector`)."""
+
+PRESETS["diffusionvs-shortcut-pnp-angle-turns-abc"] = PRESETS[
+    "diffusionvs-shortcut-pnp-angle-abc"
+].replace(hard_turns=0.25)
+"""`diffusionvs-shortcut-pnp-angle-abc` trained with a quarter of its episodes' goals turned
+more than 150 deg from the start (`hard_turns=0.25`, about twice the sets' own share of such
+starts), same budget: those starts are where the shipped policy still loses the tag, a
+precision miss in states it rarely visits. It replaces `diffusionvs-shortcut-pnp-abc` only if
+it beats it on both B and C on 300 validation episodes per set (seed 1, `detector`)."""
+
+PRESETS["diffusionvs-shortcut-narrow"] = PRESETS["diffusionvs-shortcut"].replace(width=128)
+"""`diffusionvs-shortcut` at width 128, same recipe and budget: at batch 1 a 2-step sample runs
+the width-256 trunk twice, about twice the regression policy's one pass, and a width-128 pass
+costs a quarter of the multiply-adds (`benchmarks/inference_latency.py`). It ships if its
+Set-A success under `detector` is at least `diffusionvs-shortcut`'s on 300 validation episodes
+(seed 1), and at its 2 sampling steps at least its own at 8 (the issue's 10-step reference; a
+shortcut head samples in powers of two)."""
+
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
     "diffusionvs-shortcut-pnp-abc-raw": "the ablation without pose-error features: below "
@@ -147,6 +174,15 @@ NOT_SHIPPED: dict[str, str] = {
     "diffusionvs-shortcut-pnp-angle-wide-abc": "missed its rule: below "
     "diffusionvs-shortcut-pnp-abc on Sets B and C (96 / 87 % against 97 / 90 %, 300 episodes "
     "each, validation seed 1)",
+    "diffusionvs-shortcut-pnp-angle-hist-abc": "missed its rule: above "
+    "diffusionvs-shortcut-pnp-abc on Set B and below it on C (98 / 88 % against 97 / 90 %, 300 "
+    "episodes each, validation seed 1; 16 stalls on C against 11)",
+    "diffusionvs-shortcut-pnp-angle-turns-abc": "missed its rule: below "
+    "diffusionvs-shortcut-pnp-abc on Sets B and C (95 / 88 % against 97 / 90 %, 300 episodes "
+    "each, validation seed 1; more losses on goals turned over 150 deg, not fewer)",
+    "diffusionvs-shortcut-narrow": "missed its rule: level with diffusionvs-shortcut on Set A "
+    "(287 against 286 of 300 episodes, validation seed 1, detector), but at its 2 sampling steps "
+    "one episode below its own 8 (287 against 288)",
     "regression-pnp-angle-abc": "missed its rule: below regression-pnp-abc on Set C (B / C "
     "83 / 66 % against 81 / 69 %, 300 episodes each, validation seed 1)",
 }

@@ -79,7 +79,11 @@ class Run(RunBase):
     def _collector(self, student: bool) -> Collector:
         cfg = self.cfg
         env = ServoEnv(
-            cfg.num_envs, tuple(cfg.sampling), n_obs=cfg.n_obs, observation=cfg.observation
+            cfg.num_envs,
+            tuple(cfg.sampling),
+            n_obs=cfg.n_obs,
+            observation=cfg.observation,
+            hard_turns=cfg.hard_turns,
         )
         policy = copy.deepcopy(self.learner.published()).eval() if student else None
         # a resumed run starts fresh episodes from a seed that depends on where it stopped
