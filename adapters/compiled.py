@@ -65,7 +65,9 @@ class PlanGraph(nn.Module):
     `head.resolve(**decoder.sampling)` at build time) from `noise` scaled by the temperature and
     decodes with its codec; a regression head or any other decoder (e.g. GraphVSDecoder) is
     deterministic, has noise_dim 0 and ignores `noise`. A sampler that draws noise at every step
-    (DDPM ancestral) has no fixed graph and is refused.
+    (DDPM ancestral) has no fixed graph and is refused. A diffusion decoder that averages
+    `samples` draws takes their noise side by side, (B, samples * H * D): the same numbers, in
+    the same order, as the eager path draws for its B * samples rows.
     """
 
     def __init__(self, decoder: nn.Module) -> None:
@@ -73,12 +75,8 @@ class PlanGraph(nn.Module):
         self.decoder = decoder
         self.plan: tuple = ()
         self.noise_dim = 0
+        self.samples = 1
         if isinstance(decoder, HeadDecoder):
-            if getattr(decoder, "samples", 1) != 1:
-                raise ValueError(
-                    f"a compiled or exported plan draws one sample per row, this decoder "
-                    f"averages {decoder.samples}; set decoder.samples = 1 first"
-                )
             self.plan = decoder.head.resolve(**decoder.sampling)
             if isinstance(decoder.head, DiffusionHead):
                 sampler = self.plan[0]
@@ -88,7 +86,8 @@ class PlanGraph(nn.Module):
                         "compile or export a deterministic sampler (set decoder.sampling)"
                     )
                 cfg = decoder.head.config
-                self.noise_dim = cfg.horizon * cfg.action_dim
+                self.samples = decoder.samples
+                self.noise_dim = self.samples * cfg.horizon * cfg.action_dim
 
     def forward(self, feature: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         dec = self.decoder
@@ -99,7 +98,14 @@ class PlanGraph(nn.Module):
             return dec.codec.decode_tensor(dec.head.draw(feature))
         sampler, steps, temperature = self.plan
         z = noise if temperature == 1.0 else noise * temperature
-        return dec.codec.decode_tensor(dec.head.denoise(feature, z, sampler, steps))
+        k = self.samples
+        if k == 1:
+            return dec.codec.decode_tensor(dec.head.denoise(feature, z, sampler, steps))
+        # row i's k draws are rows i*k .. i*k+k-1, as DiffusionDecoder.sample draws them
+        rows = feature.repeat_interleave(k, 0)
+        z = z.reshape(rows.shape[0], self.noise_dim // k)
+        draws = dec.codec.decode_tensor(dec.head.denoise(rows, z, sampler, steps))
+        return draws.unflatten(0, (-1, k)).mean(1)
 
 
 class ActGraph(nn.Module):
@@ -147,6 +153,7 @@ class CompiledPlan:
         batch_size, dtype: the only input batch size and dtype it accepts.
         plan: the decoder's (sampler, steps, temperature) it was built for.
         noise_dim: width of the noise input (0: deterministic decoder).
+        samples: the decoder's draws averaged per row it was built for (`samples`).
         inputs: the observation tensors the graph reads before the noise (an ActGraph, the
             encoder compiled in), or () when its first input is the encoder's feature (B, F)
             (a PlanGraph behind a recurrent encoder, which runs eagerly).
@@ -159,6 +166,7 @@ class CompiledPlan:
     plan: tuple
     noise_dim: int
     inputs: tuple[str, ...] = ()
+    samples: int = 1
 
     def __call__(self, *tensors: torch.Tensor) -> torch.Tensor:
         return self.graph(*tensors)
@@ -201,7 +209,7 @@ def compile_plan(
         graph(*example)  # fills the schedule and codec caches outside the trace
         compiled = _aoti(graph, example) if backend == "aoti" else _jit(graph, example)
     return CompiledPlan(
-        compiled, backend, batch_size, dtype, plan.plan, plan.noise_dim, tuple(inputs)
+        compiled, backend, batch_size, dtype, plan.plan, plan.noise_dim, tuple(inputs), plan.samples
     )
 
 

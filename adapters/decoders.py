@@ -108,8 +108,8 @@ class DiffusionDecoder(HeadDecoder):
     `samples` (an override like `sampling`, not saved; default 1): the chunk is the mean of this
     many decoded draws per row, a Monte-Carlo estimate of the chunk's conditional mean. Where
     the draws agree it is the draw with less spread; where they split between modes it lies
-    between them, so it trades the head's multimodality for variance. The eager path only:
-    `compile()` and `export_onnx()` run one draw per row and refuse samples > 1.
+    between them, so it trades the head's multimodality for variance. `compile()` and
+    `export_onnx()` build the averaging into their graph (`PlanGraph`).
     """
 
     kind = "diffusion"

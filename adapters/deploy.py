@@ -3,12 +3,13 @@
 `export_onnx(policy, path)` writes one graph: the encoder, the sampler unrolled for the
 decoder's steps and the codec decode,
 
-    current (B, T, N, 2), desired (B, N, 2) [, pose (B, 4, 4)], noise (B, H*D)
+    current (B, T, N, 2), desired (B, N, 2) [, pose (B, 4, 4)], noise (B, K*H*D)
         -> twist chunk (B, H, 6)   (m/s, rad/s; the batch axis is dynamic)
 
-with the initial noise an input, so a run is reproducible and matches the torch policy that
-draws the same noise. The policy's config, sampling plan and a hash of its weights are stored in
-the model's metadata_props; `OnnxPolicy` checks them, so a file from another export format
+with K the decoder's `samples` (draws averaged per row, 1 unless set) and the initial noise an
+input, so a run is reproducible and matches the torch policy that draws the same noise. The
+policy's config, sampling plan and a hash of its weights are stored in the model's
+metadata_props; `OnnxPolicy` checks them, so a file from another export format
 version, or one that does not match the policy it is said to be (`expect=`), fails loudly.
 `OnnxPolicy` keeps the torch policy's receding-horizon queue and draws its noise from the same
 seeded generator, so its `reset` / `act` give the torch policy's twists (to float rounding).
@@ -57,6 +58,7 @@ def _metadata(policy: nn.Module, inputs: tuple[str, ...], plan: PlanGraph) -> di
         "diffhead.weights_sha256": weights_sha256(policy),
         "diffhead.inputs": json.dumps(list(inputs)),
         "diffhead.noise_dim": str(plan.noise_dim),
+        "diffhead.samples": str(plan.samples),
         "diffhead.horizon": str(policy.horizon),
         "diffhead.n_act": str(policy.n_act),
         "diffhead.n_obs": str(int(encoder.n_obs)),
@@ -142,13 +144,15 @@ class OnnxPolicy:
         self._queue = ActionQueue(self.n_act)
 
     def _check_matches(self, policy: nn.Module, path) -> None:
-        plan = PlanGraph(policy.decoder).plan
+        plan = PlanGraph(policy.decoder)
         want = {
             "diffhead.policy": json.dumps(policy.config(), sort_keys=True),
-            "diffhead.plan": json.dumps(list(plan)),
+            "diffhead.plan": json.dumps(list(plan.plan)),
+            "diffhead.samples": str(plan.samples),
             "diffhead.weights_sha256": weights_sha256(policy),
         }
-        differ = [k.removeprefix("diffhead.") for k, v in want.items() if self.meta.get(k) != v]
+        meta = {"diffhead.samples": "1", **self.meta}  # exported before `samples` existed: 1
+        differ = [k.removeprefix("diffhead.") for k, v in want.items() if meta.get(k) != v]
         if differ:
             raise ValueError(
                 f"{path} was exported from another policy (mismatch in: "

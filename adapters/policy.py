@@ -305,6 +305,11 @@ class ServoPolicy(nn.Module):
                 f"decoder.sampling changed since compile() (compiled plan {c.plan}); "
                 "call policy.compile() again"
             )
+        if getattr(self.decoder, "samples", 1) != c.samples:
+            raise ValueError(
+                f"decoder.samples changed since compile() (compiled for {c.samples} draws "
+                "per row); call policy.compile() again"
+            )
 
     def _act_compiled(self, obs: ServoObs) -> np.ndarray:
         """act() through a compiled ActGraph: the observation rows of the envs due for a plan

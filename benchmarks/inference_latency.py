@@ -10,6 +10,7 @@ Each timed call is an act() that plans a new chunk (see `planning_act_s`), at ba
 on fixed Set-A observations; medians over `--reps` calls, timed in `--rounds` rounds that
 visit every policy and path in turn (`interleaved_act_ms`). Ratios to the regression policy of
 the same family (corner: `regression`; graph: `graphvs`) are taken on the same path in this run.
+A row may be a `noise.py` row name (`diffusionvs-shortcut-pnp-abc@samples=8`: 8 draws averaged).
 One-off costs (compile, export) are reported separately.
 
     python benchmarks/inference_latency.py [--reps 300]   # -> results/inference_latency.json
@@ -27,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from _common import markdown_table, write_result
+from noise import make_policy
 
-from diffhead.adapters import ServoPolicy
 from diffhead.adapters.deploy import OnnxPolicy
 from diffhead.sim import ServoEnv
 from diffhead.sim.board import as_board
@@ -39,6 +40,7 @@ POLICIES = {  # name: the regression policy it is compared with
     "diffusionvs-ddpm": "regression",
     "diffusionvs-shortcut": "regression",
     "diffusionvs-shortcut-pnp-abc": "regression",
+    "diffusionvs-shortcut-pnp-abc@samples=8": "regression",  # 8 draws averaged per plan
     "graphvs": "graphvs",
     "graphdiffvs": "graphvs",
 }
@@ -89,16 +91,16 @@ def main() -> None:
     for b in BATCHES:
         runners = {}
         for name in POLICIES:
-            eager = ServoPolicy.load(name)
+            eager = make_policy(name)
             obs = ServoEnv(b, "A", board=as_board(eager.board), seed=3).reset()
             runners[(name, "eager")] = (eager, obs)
-            compiled = ServoPolicy.load(name)
+            compiled = make_policy(name)
             t = time.perf_counter()
             compiled.compile(b)
             one_off[f"{name}/compile/{b}"] = time.perf_counter() - t
             runners[(name, "compiled")] = (compiled, obs)
             if args.aoti and b == 1 and name in AOTI_POLICIES:
-                aoti = ServoPolicy.load(name)
+                aoti = make_policy(name)
                 t = time.perf_counter()
                 aoti.compile(b, backend="aoti")
                 backend = aoti.compiled.backend

@@ -28,6 +28,20 @@ def test_compiled_policy_gives_the_eager_twists_for_the_same_seed(
     np.testing.assert_allclose(compiled, eager, rtol=1e-6, atol=1e-7)
 
 
+def test_averaged_draws_compile_to_the_eager_twists(rollout, tiny_policy):
+    """decoder.samples = k: the graph takes the k draws' noise side by side and averages."""
+
+    def policy():
+        p = tiny_policy("shortcut", n_act=2, with_pose="pnp-error")
+        p.decoder.samples = 4
+        return p
+
+    eager = rollout(policy(), 3, reset_at=3)
+    np.testing.assert_allclose(rollout(policy().compile(3), 3, reset_at=3), eager, atol=1e-7)
+    single = rollout(tiny_policy("shortcut", n_act=2, with_pose="pnp-error"), 3, reset_at=3)
+    assert not np.allclose(single, eager)
+
+
 def test_a_subset_replan_pads_to_the_compiled_batch_and_matches_eager(rollout, tiny_policy):
     eager = rollout(tiny_policy(n_act=2), 3, reset_at=3)  # env 0 replans alone at step 3
     compiled = rollout(tiny_policy(n_act=2).compile(3), 3, reset_at=3)
@@ -46,6 +60,10 @@ def test_a_compiled_policy_refuses_another_batch_size_dtype_or_sampling_plan(
     with pytest.raises(ValueError, match="decoder.sampling changed since compile"):
         policy.act(obs2)
     policy.decoder.sampling = {}
+    policy.decoder.samples = 2
+    with pytest.raises(ValueError, match="decoder.samples changed since compile"):
+        policy.act(obs2)
+    policy.decoder.samples = 1
     policy.double()
     with pytest.raises(ValueError, match="compiled for torch.float32, its weights are now"):
         policy.act(obs2)

@@ -41,11 +41,9 @@ def test_decoders_reject_the_wrong_head_and_name_valid_outputs():
         DiffusionDecoder(DiffusionHead(16, width=32, depth=1), output="first")
 
 
-def test_samples_averages_that_many_draws_per_row_and_compile_refuses_it():
+def test_samples_averages_that_many_draws_per_row():
     """samples=k is the mean of the k draws one call with k copies of each row would make
-    (same generator), so it is reproducible; compiled and exported plans refuse it."""
-    from diffhead.adapters.compiled import PlanGraph
-
+    (same generator), so it is reproducible (test_compiled / test_deploy: the graphs too)."""
     dec = DiffusionDecoder.for_features(5, horizon=2, width=16, depth=1, objective="shortcut")
     feature = torch.randn(3, 5)
     draws = dec.sample(feature.repeat_interleave(4, 0), torch.Generator().manual_seed(2))
@@ -54,8 +52,6 @@ def test_samples_averages_that_many_draws_per_row_and_compile_refuses_it():
     assert mean.shape == (3, 2, 6)
     torch.testing.assert_close(mean, draws.view(3, 4, 2, 6).mean(1))
     assert not torch.allclose(mean, draws[::4])  # not a single draw
-    with pytest.raises(ValueError, match="set decoder.samples = 1"):
-        PlanGraph(dec)
     for bad in (0, 2.0, True, 257):
         with pytest.raises(ValueError, match=r"samples must be an int in \[1, 256\]"):
             dec.samples = bad

@@ -37,6 +37,19 @@ def test_onnx_policy_gives_the_torch_twists_for_the_same_noise(
     )
 
 
+def test_averaged_draws_export_to_the_torch_twists(tmp_path, rollout, tiny_policy):
+    policy = tiny_policy("shortcut", n_act=2, with_pose="pnp-error")
+    policy.decoder.samples = 4
+    onnx_policy = OnnxPolicy(policy.export_onnx(tmp_path / "p.onnx"), expect=policy)
+    assert onnx_policy.noise_dim == 4 * 4 * 8  # samples x horizon x the codec's 8 numbers
+    np.testing.assert_allclose(
+        rollout(onnx_policy, 3, reset_at=2), rollout(policy, 3, reset_at=2), atol=1e-5, rtol=0
+    )
+    policy.decoder.samples = 1
+    with pytest.raises(ValueError, match=r"mismatch in: samples\)"):
+        OnnxPolicy(tmp_path / "p.onnx", expect=policy)
+
+
 def test_a_file_from_another_policy_or_sampling_plan_is_refused(tmp_path, tiny_policy):
     policy = tiny_policy(n_act=2)
     path = export_onnx(policy, tmp_path / "p.onnx")
