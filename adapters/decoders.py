@@ -45,6 +45,23 @@ class HeadDecoder(nn.Module):
             raise ValueError(f"unknown output {output!r}; valid: {', '.join(OUTPUTS)}")
         self.head, self.codec, self.output = head, codec, output
         self.sampling: dict = {}  # overrides for head.sample (e.g. {"steps": 2}); not saved
+        self._samples = 1
+
+    @property
+    def samples(self) -> int:
+        """Draws averaged per row (`DiffusionDecoder`); always 1 for a deterministic head."""
+        return self._samples
+
+    @samples.setter
+    def samples(self, k: int) -> None:
+        if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= MAX_SAMPLES:
+            raise ValueError(f"samples must be an int in [1, {MAX_SAMPLES}], got {k!r}")
+        if k != 1 and not isinstance(self.head, DiffusionHead):
+            raise ValueError(
+                f"samples averages draws of a diffusion head; this decoder's "
+                f"{type(self.head).__name__} is deterministic"
+            )
+        self._samples = k
 
     @property
     def in_features(self) -> int:
@@ -118,17 +135,6 @@ class DiffusionDecoder(HeadDecoder):
         if not isinstance(head, DiffusionHead):
             raise TypeError(f"DiffusionDecoder needs a DiffusionHead, got {type(head).__name__}")
         super().__init__(head, codec, **kw)
-        self._samples = 1
-
-    @property
-    def samples(self) -> int:
-        return self._samples
-
-    @samples.setter
-    def samples(self, k: int) -> None:
-        if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= MAX_SAMPLES:
-            raise ValueError(f"samples must be an int in [1, {MAX_SAMPLES}], got {k!r}")
-        self._samples = k
 
     def sample(self, feature: torch.Tensor, generator: torch.Generator | None = None):
         """`HeadDecoder.sample`, averaged over `samples` draws per row: (B, F) -> (B, H, 6)."""

@@ -56,3 +56,6 @@ def test_samples_averages_that_many_draws_per_row():
         with pytest.raises(ValueError, match=r"samples must be an int in \[1, 256\]"):
             dec.samples = bad
     assert dec.samples == 4
+    regression = RegressionDecoder.for_features(5, horizon=2, width=16, depth=1)
+    with pytest.raises(ValueError, match="RegressionHead is deterministic"):
+        regression.samples = 2

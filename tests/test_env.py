@@ -126,7 +126,7 @@ def test_hard_turns_oversample_goals_turned_past_the_threshold():
     for k, name in enumerate("ABC"):  # redrawn goals stay in their env's set
         z, s = hard.T_wd[k::3, 2, 3], SAMPLING_SETS[name]
         assert np.all((z >= s.h_min) & (z <= s.h_max))
-    for bad in (-0.1, 1.0, float("nan")):
+    for bad in (-0.1, 1.0, float("nan"), "0.2", True):
         with pytest.raises(ValueError, match="hard_turns"):
             ServoEnv(2, hard_turns=bad)
 

@@ -157,7 +157,7 @@ it beats it on both B and C on 300 validation episodes per set (seed 1, `detecto
 PRESETS["diffusionvs-shortcut-narrow"] = PRESETS["diffusionvs-shortcut"].replace(width=128)
 """`diffusionvs-shortcut` at width 128, same recipe and budget: at batch 1 a 2-step sample runs
 the width-256 trunk twice, about twice the regression policy's one pass, and a width-128 pass
-costs a quarter of the multiply-adds (`benchmarks/inference_latency.py`). It ships if its
+costs a quarter of the multiply-adds. It ships if its
 Set-A success under `detector` is at least `diffusionvs-shortcut`'s on 300 validation episodes
 (seed 1), and at its 2 sampling steps at least its own at 8 (the issue's 10-step reference; a
 shortcut head samples in powers of two)."""
