@@ -162,6 +162,16 @@ Set-A success under `detector` is at least `diffusionvs-shortcut`'s on 300 valid
 (seed 1), and at its 2 sampling steps at least its own at 8 (the issue's 10-step reference; a
 shortcut head samples in powers of two)."""
 
+for _h in (2, 4):
+    PRESETS[f"diffusionvs-shortcut-pnp-angle-h{_h}-abc"] = PRESETS[
+        "diffusionvs-shortcut-pnp-angle-abc"
+    ].replace(horizon=_h)
+"""`diffusionvs-shortcut-pnp-angle-abc` with a chunk of 2 or 4 twists instead of 8, same budget:
+it executes only the first twist of each plan (`n_act=1`), and the far entries of a chunk,
+guesses about states a noisy view cannot pin down, take most of the loss. Each replaces
+`diffusionvs-shortcut-pnp-abc` only if it beats it on both B and C on 300 validation episodes
+per set (seed 1, `detector`); if both do, the one better on C."""
+
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
     "diffusionvs-shortcut-pnp-abc-raw": "the ablation without pose-error features: below "
@@ -183,6 +193,12 @@ NOT_SHIPPED: dict[str, str] = {
     "diffusionvs-shortcut-narrow": "missed its rule: level with diffusionvs-shortcut on Set A "
     "(287 against 286 of 300 episodes, validation seed 1, detector), but at its 2 sampling steps "
     "one episode below its own 8 (287 against 288)",
+    "diffusionvs-shortcut-pnp-angle-h2-abc": "missed its rule: below "
+    "diffusionvs-shortcut-pnp-abc on Sets B and C (93 / 79 % against 97 / 90 %, 300 episodes "
+    "each, validation seed 1; 30 lost tags and 30 stalls on C)",
+    "diffusionvs-shortcut-pnp-angle-h4-abc": "missed its rule: level with "
+    "diffusionvs-shortcut-pnp-abc on Set B and below it on C (97 / 88 % against 97 / 90 %, 300 "
+    "episodes each, validation seed 1)",
     "regression-pnp-angle-abc": "missed its rule: below regression-pnp-abc on Set C (B / C "
     "83 / 66 % against 81 / 69 %, 300 episodes each, validation seed 1)",
 }
