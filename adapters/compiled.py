@@ -33,7 +33,7 @@ from torch import nn
 from diffhead.heads import DiffusionHead
 from diffhead.samplers import SAMPLERS
 
-from .decoders import HeadDecoder
+from .decoders import HeadDecoder, mean_of_draws
 
 BACKENDS = ("jit", "aoti")
 _NUMPY_DTYPES = {torch.float16: np.float16, torch.float32: np.float32, torch.float64: np.float64}
@@ -99,13 +99,13 @@ class PlanGraph(nn.Module):
         sampler, steps, temperature = self.plan
         z = noise if temperature == 1.0 else noise * temperature
         k = self.samples
-        if k == 1:
-            return dec.codec.decode_tensor(dec.head.denoise(feature, z, sampler, steps))
-        # row i's k draws are rows i*k .. i*k+k-1, as DiffusionDecoder.sample draws them
-        rows = feature.repeat_interleave(k, 0)
-        z = z.reshape(rows.shape[0], self.noise_dim // k)
-        draws = dec.codec.decode_tensor(dec.head.denoise(rows, z, sampler, steps))
-        return draws.unflatten(0, (-1, k)).mean(1)
+        if k > 1:  # the k draws' noise side by side -> one row per draw
+            z = z.reshape(-1, self.noise_dim // k)
+        return mean_of_draws(
+            feature,
+            k,
+            lambda rows: dec.codec.decode_tensor(dec.head.denoise(rows, z, sampler, steps)),
+        )
 
 
 class ActGraph(nn.Module):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import torch
@@ -16,7 +17,20 @@ if TYPE_CHECKING:
     from diffhead.train import TrainConfig
 
 OUTPUTS = ("chunk", "twist")
-MAX_SAMPLES = 256  # DiffusionDecoder.samples: draws averaged per row (batch B runs B * samples)
+MAX_SAMPLES = 256  # HeadDecoder.samples: draws averaged per row (batch B runs B * samples)
+
+
+def mean_of_draws(
+    feature: torch.Tensor, k: int, draw: Callable[[torch.Tensor], torch.Tensor]
+) -> torch.Tensor:
+    """The mean of k draws per row: feature (B, F) -> draw(rows) (B * k, H, 6) -> (B, H, 6).
+
+    Row i's draws are rows i*k .. i*k + k - 1 of what `draw` gets, so the eager path (which
+    draws their noise in that order) and a compiled graph (which takes it side by side,
+    (B, k * H * D)) see the same numbers. k = 1 is draw(feature) itself, no copy."""
+    if k == 1:
+        return draw(feature)
+    return draw(feature.repeat_interleave(k, 0)).unflatten(0, (-1, k)).mean(1)
 
 
 class HeadDecoder(nn.Module):
@@ -138,11 +152,8 @@ class DiffusionDecoder(HeadDecoder):
 
     def sample(self, feature: torch.Tensor, generator: torch.Generator | None = None):
         """`HeadDecoder.sample`, averaged over `samples` draws per row: (B, F) -> (B, H, 6)."""
-        k = self._samples
-        if k == 1:
-            return super().sample(feature, generator)
-        draws = super().sample(feature.repeat_interleave(k, 0), generator)
-        return draws.view(feature.shape[0], k, *draws.shape[1:]).mean(1)
+        draw = super().sample
+        return mean_of_draws(feature, self._samples, lambda rows: draw(rows, generator))
 
     @classmethod
     def for_features(cls, in_features: int, **head_kwargs) -> DiffusionDecoder:

@@ -355,7 +355,7 @@ class ServoEnv:
         if self.hard_turns:
             redo = rng.random(len(idx)) < self.hard_turns
             for _ in range(HARD_TURN_TRIES):  # about 1 in 6 goals of any set is turned that far
-                redo &= pose_errors(start, goal)[1] <= HARD_TURN_DEG
+                redo[redo] = pose_errors(start[redo], goal[redo])[1] <= HARD_TURN_DEG
                 if not redo.any():
                     break
                 for k, sampling in enumerate(self.samplings):
