@@ -27,7 +27,7 @@ from _common import markdown_table, write_result
 from diffhead.adapters import ServoPolicy
 from diffhead.bench import episodes, evaluate
 from diffhead.bench.failures import failure_table
-from diffhead.control import CONTROLLERS, make_controller
+from diffhead.control import CONTROLLERS, VisibilityFilter, make_controller
 
 LEARNED = (
     "diffusionvs",
@@ -50,27 +50,38 @@ OTHER_SETS = ("exact", "detector")
 
 
 def make_policy(name: str):
-    """A row by name: a controller, a shipped checkpoint, `<checkpoint>@<n_act>` (its plan
-    executed for n_act steps), `<checkpoint>@steps=<n>` (sampled in n steps) or
-    `<checkpoint>@samples=<k>` (the mean of k draws, `DiffusionDecoder.samples`)."""
-    if name in CONTROLLERS:
-        return make_controller(name)
-    base, _, option = name.partition("@")
-    policy = ServoPolicy.load(base)
-    if option.startswith("steps="):
-        policy.decoder.sampling = {"steps": int(option.removeprefix("steps="))}
-    elif option.startswith("samples="):
-        policy.decoder.samples = int(option.removeprefix("samples="))
-    elif option:
-        policy = ServoPolicy(
-            policy.encoder,
-            policy.decoder,
-            n_act=int(option),
-            board=policy.board,
-            seed=policy.seed,
-            meta=policy.meta,
-        )
-    return policy
+    """A row by name: a controller or a shipped checkpoint, then any of these options, each
+    after an `@`: `<n_act>` (its plan executed for n_act steps), `steps=<n>` (sampled in n
+    steps), `samples=<k>` (the mean of k draws, `DiffusionDecoder.samples`) and `visibility`
+    (its twists through `control.VisibilityFilter` at its defaults), e.g.
+    `diffusionvs-shortcut-pnp-abc@samples=8@visibility` or `pnp-pbvs@visibility`."""
+    base, *options = name.split("@")
+    policy = make_controller(base) if base in CONTROLLERS else ServoPolicy.load(base)
+    filtered = False
+    for option in options:
+        if option == "visibility":
+            filtered = True
+        elif not isinstance(policy, ServoPolicy):
+            raise ValueError(f"{base!r} is a controller: it takes only the @visibility option")
+        elif option.startswith("steps="):
+            policy.decoder.sampling = {"steps": int(option.removeprefix("steps="))}
+        elif option.startswith("samples="):
+            policy.decoder.samples = int(option.removeprefix("samples="))
+        elif option.isdigit():
+            policy = ServoPolicy(
+                policy.encoder,
+                policy.decoder,
+                n_act=int(option),
+                board=policy.board,
+                seed=policy.seed,
+                meta=policy.meta,
+            )
+        else:
+            raise ValueError(
+                f"unknown row option {option!r} in {name!r}; valid: <n_act>, steps=<n>, "
+                "samples=<k>, visibility"
+            )
+    return VisibilityFilter(policy) if filtered else policy
 
 
 def cell(name: str, set_name: str, observation: str, trials: int, seed: int) -> dict:

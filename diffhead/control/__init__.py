@@ -10,17 +10,20 @@ from diffhead.control.defaults import (
     HYBRID_IMAGE_WEIGHT,
     MAX_LOST_FRAMES,
     MAX_STEPS,
+    VISIBILITY_MARGIN_PX,
 )
 from diffhead.control.laws import (
     board_plane,
     hybrid_points,
     ibvs_points,
+    image_border_barrier,
     image_point_interaction,
     least_squares_twist,
     pbvs_points,
     pbvs_pose,
     plane_barrier,
     point3d_interaction,
+    project_twist,
 )
 from diffhead.control.policies import (
     CONTROLLERS,
@@ -31,6 +34,7 @@ from diffhead.control.policies import (
     PnPPBVS,
     make_controller,
 )
+from diffhead.control.safety import VisibilityFilter
 
 __all__ = [
     "CONTROLLERS",
@@ -44,10 +48,13 @@ __all__ = [
     "MAX_STEPS",
     "PBVS",
     "PnPPBVS",
+    "VISIBILITY_MARGIN_PX",
+    "VisibilityFilter",
     "Expert",
     "board_plane",
     "hybrid_points",
     "ibvs_points",
+    "image_border_barrier",
     "image_point_interaction",
     "least_squares_twist",
     "make_controller",
@@ -55,4 +62,5 @@ __all__ = [
     "pbvs_pose",
     "plane_barrier",
     "point3d_interaction",
+    "project_twist",
 ]

@@ -18,6 +18,10 @@ Why these numbers (measured with benchmarks/classical.py, 640x480 f = 600 px, 0.
   board's back (9 of 100 Set-A episodes for the hybrid expert, seed 0). 0.2 m is half the lowest
   sampled camera height (0.4 m, every set); with it no episode crossed and none failed
   (300 per set, seed 1).
+* VISIBILITY_MARGIN_PX = 10.0: the border band `control.VisibilityFilter` keeps every corner out
+  of. Half the pose sampler's 20 px margin (`sim.sampling.SAMPLE_MARGIN_PX`), so a goal view
+  never lies in the band and the filter cannot move a goal; above the detector's calibrated
+  3 px border threshold with room for a step's linearization error and the corner noise.
 * MAX_LOST_FRAMES = 5: in rendered mode an episode fails when the tag is undetected for this
   many consecutive frames (0.25 s), tolerating single-frame detector drop-outs.
 """
@@ -27,4 +31,5 @@ GAIN = 2.0
 MAX_STEPS = 200
 HYBRID_IMAGE_WEIGHT = 1.5
 BOARD_CLEARANCE = 0.2
+VISIBILITY_MARGIN_PX = 10.0
 MAX_LOST_FRAMES = 5

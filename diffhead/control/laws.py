@@ -122,6 +122,56 @@ def plane_barrier(P: np.ndarray, clearance: float, rate: float) -> tuple[np.ndar
     return a, -rate * (d - clearance)
 
 
+def image_border_barrier(
+    x: np.ndarray, Z: np.ndarray, lo: np.ndarray, hi: np.ndarray, rate: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A control barrier per point and image side that keeps normalized points x (B, N, 2)
+    inside the box lo <= x <= hi ((2,) each, normalized image coordinates): for each side's
+    gap h (x - lo or hi - x), dh/dt >= -rate h, with dx/dt = L_x(x, Z) xi (Z (B, N) the points'
+    depths, m). As for `plane_barrier`, a gap shrinks by at most the factor (1 - rate dt) per
+    step, so a point inside the box stays inside for rate dt < 1 (to first order in the
+    step). Returns the constraints a . xi >= b of `project_twist`: a (B, 4N, 6), b (B, 4N),
+    point by point the rows x >= lo, then x <= hi."""
+    L = image_point_interaction(x, Z)  # (B, N, 2, 6)
+    a = np.concatenate([L, -L], axis=2)
+    b = np.concatenate([-rate * (x - lo), -rate * (hi - x)], axis=2)
+    return a.reshape(len(x), -1, 6), b.reshape(len(x), -1)
+
+
+def project_twist(
+    xi: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-9, max_sweeps: int = 200
+) -> np.ndarray:
+    """The twists closest to xi (B, 6) (Euclidean: m/s and rad/s weighed alike) that satisfy
+    every constraint a[:, k] . xi >= b[:, k] (a (B, K, 6), b (B, K)). Returns (B, 6), xi itself
+    (bit for bit) on every row that already satisfies them.
+
+    Solved by Hildreth's dual coordinate ascent (the exact projection onto the polyhedron in
+    the limit), on the violating rows only; it stops once no row violates a constraint by more
+    than `tol`. A constraint whose a is zero cannot be met and is left out; an infeasible row
+    returns its last iterate after `max_sweeps` sweeps.
+    """
+    xi = np.array(xi, dtype=np.float64)
+    norm2 = np.einsum("bki,bki->bk", a, a)
+    short = np.where(norm2 > 0, b - np.einsum("bki,bi->bk", a, xi), 0.0)
+    rows = np.flatnonzero((short > tol).any(axis=-1))
+    if rows.size == 0:
+        return xi
+    a, b, x, norm2 = a[rows], b[rows], xi[rows], norm2[rows]
+    inv = np.where(norm2 > 0, 1.0 / np.where(norm2 > 0, norm2, 1.0), 0.0)
+    lam = np.zeros(b.shape)
+    for _ in range(max_sweeps):
+        for k in range(b.shape[1]):
+            ak = a[:, k]
+            new = np.maximum(0.0, lam[:, k] + (b[:, k] - np.einsum("bi,bi->b", ak, x)) * inv[:, k])
+            x += (new - lam[:, k])[:, None] * ak
+            lam[:, k] = new
+        gap = b - np.einsum("bki,bi->bk", a, x)
+        if np.all(np.where(norm2 > 0, gap, 0.0) <= tol):
+            break
+    xi[rows] = x
+    return xi
+
+
 def pbvs_points(
     P: np.ndarray,
     P_star: np.ndarray,
