@@ -10,7 +10,9 @@ Each timed call is an act() that plans a new chunk (see `planning_act_s`), at ba
 on fixed Set-A observations; medians over `--reps` calls, timed in `--rounds` rounds that
 visit every policy and path in turn (`interleaved_act_ms`). Ratios to the regression policy of
 the same family (corner: `regression`; graph: `graphvs`) are taken on the same path in this run.
-A row may be a `noise.py` row name (`diffusionvs-shortcut-pnp-abc@samples=8`: 8 draws averaged).
+A row may be a `noise.py` row name (`diffusionvs-shortcut-pnp-abc@samples=8`: 8 draws averaged;
+`@visibility` last: every path's act() behind `control.VisibilityFilter`, whose PnP on the
+current view and projection are timed with it).
 One-off costs (compile, export) are reported separately.
 
     python benchmarks/inference_latency.py [--reps 300]   # -> results/inference_latency.json
@@ -31,6 +33,7 @@ from _common import markdown_table, write_result
 from noise import make_policy
 
 from diffhead.adapters.deploy import OnnxPolicy
+from diffhead.control import VisibilityFilter
 from diffhead.sim import ServoEnv
 from diffhead.sim.board import as_board
 
@@ -41,6 +44,7 @@ POLICIES = {  # name: the regression policy it is compared with
     "diffusionvs-shortcut": "regression",
     "diffusionvs-shortcut-pnp-abc": "regression",
     "diffusionvs-shortcut-pnp-abc@samples=8": "regression",  # 8 draws averaged per plan
+    "diffusionvs-shortcut-pnp-abc@samples=8@visibility": "regression",  # the B / C setting
     "graphvs": "graphvs",
     "graphdiffvs": "graphvs",
 }
@@ -53,9 +57,10 @@ def planning_act_s(policy, obs, reps: int) -> list[float]:
     before each call (untimed; a corner policy keeps no other state), with n_act = 1 (the
     recurrent graph policies) every call plans anyway and the memory carries on."""
     everyone = np.ones(obs.batch_size, dtype=bool)
+    n_act = getattr(policy, "policy", policy).n_act  # a VisibilityFilter's wrapped policy's
     times = []
     for _ in range(reps):
-        if policy.n_act > 1:
+        if n_act > 1:
             policy.reset(everyone)
         t = time.perf_counter()
         policy.act(obs)
@@ -91,27 +96,29 @@ def main() -> None:
     for b in BATCHES:
         runners = {}
         for name in POLICIES:
-            eager = make_policy(name)
+            base = name.removesuffix("@visibility")
+            wrap = VisibilityFilter if base != name else lambda policy: policy
+            eager = make_policy(base)
             obs = ServoEnv(b, "A", board=as_board(eager.board), seed=3).reset()
-            runners[(name, "eager")] = (eager, obs)
-            compiled = make_policy(name)
+            runners[(name, "eager")] = (wrap(eager), obs)
+            compiled = make_policy(base)
             t = time.perf_counter()
             compiled.compile(b)
             one_off[f"{name}/compile/{b}"] = time.perf_counter() - t
-            runners[(name, "compiled")] = (compiled, obs)
+            runners[(name, "compiled")] = (wrap(compiled), obs)
             if args.aoti and b == 1 and name in AOTI_POLICIES:
-                aoti = make_policy(name)
+                aoti = make_policy(base)
                 t = time.perf_counter()
                 aoti.compile(b, backend="aoti")
                 backend = aoti.compiled.backend
                 one_off[f"{name}/compile-{backend}/{b}"] = time.perf_counter() - t
                 path = backend if backend == "aoti" else "aoti-fell-back-to-jit"
-                runners[(name, path)] = (aoti, obs)
+                runners[(name, path)] = (wrap(aoti), obs)
             if eager.encoder.config()["type"] == "corners":
                 t = time.perf_counter()
-                onnx_policy = OnnxPolicy(eager.export_onnx(tmp / f"{name}.onnx"), threads=1)
+                onnx_policy = OnnxPolicy(eager.export_onnx(tmp / f"{base}.onnx"), threads=1)
                 one_off[f"{name}/export/{b}"] = time.perf_counter() - t
-                runners[(name, "onnx")] = (onnx_policy, obs)
+                runners[(name, "onnx")] = (wrap(onnx_policy), obs)
         reps = args.reps if b == 1 else max(20, args.reps // 10)
         for (name, path), ms in interleaved_act_ms(runners, reps, args.rounds).items():
             results.append({"policy": name, "batch": b, "path": path, "act_ms": ms})

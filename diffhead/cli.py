@@ -189,13 +189,23 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _load_policy(args: argparse.Namespace):
+    """The evaluated policy: a controller or a checkpoint (with its `--samples`), wrapped in
+    `control.VisibilityFilter` with `--visibility-filter`."""
+    from diffhead.control import VisibilityFilter, make_controller
+
     if args.controller:
-        from diffhead.control import make_controller
+        if args.samples is not None:
+            raise ValueError("--samples applies to a diffusion --checkpoint, not a controller")
+        policy = make_controller(args.controller, board=args.board)
+    else:
+        from diffhead.adapters import ServoPolicy
 
-        return make_controller(args.controller, board=args.board)
-    from diffhead.adapters import ServoPolicy
-
-    return ServoPolicy.load(args.checkpoint)
+        policy = ServoPolicy.load(args.checkpoint)
+        if args.samples is not None:
+            if not hasattr(policy.decoder, "samples"):
+                raise ValueError(f"--samples: a {type(policy.decoder).__name__} draws no samples")
+            policy.decoder.samples = args.samples
+    return VisibilityFilter(policy, board=args.board) if args.visibility_filter else policy
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -205,6 +215,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     _threads(args.threads)
     policy = _load_policy(args)
     name = args.controller or Path(str(args.checkpoint)).name
+    name += f"-samples{args.samples}" if args.samples is not None else ""
+    name += "-visibility" if args.visibility_filter else ""
     report = evaluate(
         policy,
         args.set,
@@ -479,6 +491,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument(
         "--pixel-noise", type=float, default=0.0, help="deprecated: --observation gaussian:<px>:0"
+    )
+    e.add_argument(
+        "--samples",
+        type=int,
+        help="a diffusion checkpoint's plan as the mean of this many draws "
+        "(DiffusionDecoder.samples; default 1)",
+    )
+    e.add_argument(
+        "--visibility-filter",
+        action="store_true",
+        help="pass the twists through control.VisibilityFilter (corners kept 10 px inside "
+        "the image, the camera 0.2 m above the board)",
     )
     e.add_argument("--out", help="report JSON (default eval_out/eval-<name>-<set>-<obs>.json)")
     e.add_argument("--plot", help="also write the report's PNG here")

@@ -5,7 +5,11 @@ twist (camera frame, linear first, m/s and rad/s) to your arm's velocity control
 Camera to your calibrated intrinsics. Here a PyBullet render stands in for the camera and the
 twist is integrated into a simulated pose, so the script runs anywhere:
 
-    python examples/real_camera.py [--steps 200] [--checkpoint diffusionvs]
+    python examples/real_camera.py [--steps 200] [--checkpoint diffusionvs] [--visibility-filter]
+
+`--visibility-filter` passes the twists through `control.VisibilityFilter`, which keeps every
+corner 10 px inside the image and the camera 0.2 m above the board, from the detected corners
+alone: the setting for goals turned far from the start.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import numpy as np
 
 from diffhead.adapters import ServoPolicy
 from diffhead.bench import episodes
-from diffhead.control import DT
+from diffhead.control import DT, VisibilityFilter
 from diffhead.geometry import pose_errors, se3_exp
 from diffhead.sim import Camera, ImageObserver, PyBulletScene, TagBoard
 
@@ -26,10 +30,13 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="diffusionvs")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--episode", type=int, default=0, help="which frozen Set-A episode")
+    ap.add_argument("--visibility-filter", action="store_true")
     args = ap.parse_args()
 
     camera, board = Camera(), TagBoard()  # your intrinsics and your tag (0.2 m, id 0)
     policy = ServoPolicy.load(args.checkpoint)
+    if args.visibility_filter:
+        policy = VisibilityFilter(policy, board=board, camera=camera)
     scene = PyBulletScene(board, camera)  # stands in for the camera
     ep = episodes("A", args.episode + 1, seed=0)
     T_wc, T_goal = ep.start[args.episode], ep.goal[args.episode]

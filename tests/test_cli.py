@@ -138,6 +138,26 @@ def test_eval_and_compare_write_under_the_current_directory_or_where_told(
     assert "wrote compare_out/table3.json" in capsys.readouterr().out
 
 
+def test_eval_averages_draws_and_filters_twists_when_asked(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = ["eval", "--checkpoint", "diffusionvs-shortcut-pnp-abc", "--trials", "2"]
+    main(argv + ["--samples", "2", "--visibility-filter"])
+    name = "eval-diffusionvs-shortcut-pnp-abc-samples2-visibility-A-exact.json"
+    out = tmp_path / "eval_out" / name
+    policy = json.loads(out.read_text())["config"]["policy"]
+    assert policy.startswith("VisibilityFilter(ServoPolicy(") and "margin_px=10.0" in policy
+    for bad, match in (
+        (["--samples", "0"], "samples must be an int"),
+        (["--checkpoint", "regression", "--samples", "2"], "averages draws of a diffusion head"),
+    ):
+        with pytest.raises(SystemExit) as err:
+            main(argv + bad)
+        assert err.value.code == 2 and match in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--controller", "pbvs", "--samples", "2"])
+    assert "not a controller" in capsys.readouterr().err
+
+
 def test_compare_help_offers_no_backbone_choice():
     sub = next(a for a in build_parser()._actions if a.dest == "verb").choices["compare"]
     assert "--backbone" not in sub.format_help()

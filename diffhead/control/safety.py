@@ -14,9 +14,12 @@ both as control barriers that let a gap shrink by at most the factor (1 - rate d
 (`laws.image_border_barrier`, `laws.plane_barrier`), solved by `laws.project_twist`. The
 depths and the board's plane come from PnP on the observed corners and the known board
 (`control.pnp.board_points`), so it reads no privileged field and runs on a real camera
-behind a torch, ONNX or classical policy alike. Away from the border and the board plane the
-constraints are inactive and the twist passes unchanged, so a goal (sampled 20 px inside the
-image, at least 0.4 m above the board) and every twist near it are the policy's own.
+behind a torch, ONNX or classical policy alike. A constraint binds only where a corner heads
+for the border faster than `rate` times its gap to the band (or the camera for the board
+plane), so a fast twist far from the goal may be slowed, and a small one passes unchanged
+(bit for bit). A goal lies outside the band and the plane's clearance (goals are sampled 20 px
+inside the image, at least 0.4 m above the board), where a converging policy's twist goes to
+zero: the filter does not move the policy's fixed point.
 """
 
 from __future__ import annotations
