@@ -176,10 +176,15 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         name: ServoPolicy.load(src)
         for name, src in zip(["graphvs", "graphdiffvs"], sources, strict=True)
     }
+    if args.visibility_filter:
+        from diffhead.control import VisibilityFilter
+
+        policies = {name: VisibilityFilter(policy) for name, policy in policies.items()}
     result = compare(
         policies, args.sets, trials=args.trials, seed=args.seed, progress=not args.quiet
     )
     result["checkpoints"] = [str(s) for s in sources]
+    result["visibility_filter"] = bool(args.visibility_filter)
     print(format_table(result))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -523,6 +528,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         default="compare_out/table3.json",
         help="result JSON (default compare_out/table3.json)",
+    )
+    c.add_argument(
+        "--visibility-filter",
+        action="store_true",
+        help="both policies behind control.VisibilityFilter (each on its own board)",
     )
     c.add_argument("--quiet", action="store_true", help="no progress bars")
     c.set_defaults(fn=_cmd_compare)

@@ -235,3 +235,11 @@ def test_experts_turn_a_half_turn_goal_without_crossing_the_board(law):
             assert info["te"][0] < 1e-3 and info["re"][0] < 0.1
     with pytest.raises(ValueError, match="clearance"):
         Expert(clearance=-0.1)
+
+
+def test_the_cross_product_of_tag_planes_is_numpys_bit_for_bit():
+    from diffhead.control.laws import _cross
+
+    rng = np.random.default_rng(4)
+    u, v = rng.normal(size=(2, 7, 4, 3))
+    np.testing.assert_array_equal(_cross(u, v), np.cross(u, v))

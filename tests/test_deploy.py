@@ -50,6 +50,21 @@ def test_averaged_draws_export_to_the_torch_twists(tmp_path, rollout, tiny_polic
         OnnxPolicy(tmp_path / "p.onnx", expect=policy)
 
 
+def test_the_visibility_filter_behind_onnx_gives_the_torch_twists(tmp_path, rollout, tiny_policy):
+    from diffhead.control import VisibilityFilter
+
+    policy = tiny_policy("shortcut", n_act=2, with_pose="pnp")
+    onnx_policy = OnnxPolicy(policy.export_onnx(tmp_path / "p.onnx"), expect=policy)
+    torch_twists = rollout(VisibilityFilter(policy), 4)
+    np.testing.assert_allclose(
+        rollout(VisibilityFilter(onnx_policy, board=policy.board), 4),
+        torch_twists,
+        atol=1e-5,
+        rtol=0,
+    )
+    assert not np.allclose(torch_twists, rollout(policy, 4))  # an untrained policy rushes out
+
+
 def test_a_file_from_another_policy_or_sampling_plan_is_refused(tmp_path, tiny_policy):
     policy = tiny_policy(n_act=2)
     path = export_onnx(policy, tmp_path / "p.onnx")

@@ -91,6 +91,14 @@ def _enforce(xi: np.ndarray, A: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.
     return xi
 
 
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """u x v over the last axis (3,): np.cross's products in np.cross's order, at a fraction
+    of its per-call cost on small arrays (the world tests visibility with it every step)."""
+    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
+    v0, v1, v2 = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], axis=-1)
+
+
 def tag_planes(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each tag's plane seen from the camera: (n (B, T, 3), d (B, T)) from board corners
     P (B, 4T, 3) in the camera frame, in the board's order (tag by tag TL, TR, BR, BL). n is the
@@ -99,7 +107,7 @@ def tag_planes(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     P = np.asarray(P, dtype=np.float64)
     tags = P.reshape(len(P), P.shape[1] // 4, 4, 3)
     tl, tr, bl = tags[:, :, 0], tags[:, :, 1], tags[:, :, 3]
-    n = np.cross(bl - tl, tr - tl)
+    n = _cross(bl - tl, tr - tl)
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     return n, -np.einsum("btc,btc->bt", n, tl)
 
@@ -147,8 +155,10 @@ def project_twist(
 
     Solved by Hildreth's dual coordinate ascent (the exact projection onto the polyhedron in
     the limit), on the violating rows only; it stops once no row violates a constraint by more
-    than `tol`. A constraint whose a is zero cannot be met and is left out; an infeasible row
-    returns its last iterate after `max_sweeps` sweeps.
+    than `tol`. Each sweep visits only the constraints that are violated or active (a positive
+    multiplier) in some row: for the others the ascent step is zero, and at batch 1 each visit
+    costs more than the arithmetic. A constraint whose a is zero cannot be met and is left out;
+    an infeasible row returns its last iterate after `max_sweeps` sweeps.
     """
     xi = np.array(xi, dtype=np.float64)
     norm2 = np.einsum("bki,bki->bk", a, a)
@@ -159,15 +169,16 @@ def project_twist(
     a, b, x, norm2 = a[rows], b[rows], xi[rows], norm2[rows]
     inv = np.where(norm2 > 0, 1.0 / np.where(norm2 > 0, norm2, 1.0), 0.0)
     lam = np.zeros(b.shape)
+    gap = np.where(norm2 > 0, b - np.einsum("bki,bi->bk", a, x), 0.0)
     for _ in range(max_sweeps):
-        for k in range(b.shape[1]):
+        if np.all(gap <= tol):
+            break
+        for k in np.flatnonzero(((gap > tol) | (lam > 0)).any(axis=0)):
             ak = a[:, k]
             new = np.maximum(0.0, lam[:, k] + (b[:, k] - np.einsum("bi,bi->b", ak, x)) * inv[:, k])
             x += (new - lam[:, k])[:, None] * ak
             lam[:, k] = new
-        gap = b - np.einsum("bki,bi->bk", a, x)
-        if np.all(np.where(norm2 > 0, gap, 0.0) <= tol):
-            break
+        gap = np.where(norm2 > 0, b - np.einsum("bki,bi->bk", a, x), 0.0)
     xi[rows] = x
     return xi
 

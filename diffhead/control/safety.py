@@ -40,7 +40,8 @@ class VisibilityFilter:
         policy: the servo policy whose twists are filtered (`ServoPolicy`, `OnnxPolicy`, a
             classical controller, ...).
         board: the TagBoard (object, config dict or preset name) the corners belong to;
-            default the policy's `board`, else one 0.2 m tag.
+            default the policy's `board`, else one 0.2 m tag (an `OnnxPolicy` carries no
+            board: pass yours, as the depths come from its size).
         camera: the `sim.Camera` whose image the corners are kept in (its size and
             intrinsics; the corners of a `ServoObs` are normalized by it). Default `Camera()`.
         margin_px: the border band (px) no corner may enter (`VISIBILITY_MARGIN_PX`).
@@ -87,6 +88,7 @@ class VisibilityFilter:
             raise ValueError(f"clearance must be None or metres >= 0, got {clearance!r}")
         self.policy = policy
         self._board = as_board(board if board is not None else getattr(policy, "board", None))
+        self._corners = self._board.corners  # (N, 3) board frame, computed once
         self.camera = camera if camera is not None else Camera()
         if 2 * margin_px >= min(self.camera.width, self.camera.height):
             raise ValueError(
@@ -124,7 +126,7 @@ class VisibilityFilter:
         twist = np.asarray(twist, dtype=np.float64)
         if twist.shape != (obs.batch_size, 6):
             raise ValueError(f"twist must be ({obs.batch_size}, 6), got {twist.shape}")
-        corners = self._board.corners
+        corners = self._corners
         if obs.n_points != len(corners):
             raise ValueError(f"observations hold {obs.n_points} corners, the board {len(corners)}")
         x, valid = obs.current[:, -1], np.asarray(obs.valid, dtype=bool)
