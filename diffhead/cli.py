@@ -144,12 +144,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_train_sequence(args: argparse.Namespace) -> int:
     from diffhead.train import sequence
 
+    width = getattr(args, "width", None)  # the deprecated `train --backbone` spelling has none
+    if width is not None and (args.backbone or "graphvs") != "graphdiffvs":
+        raise ValueError("--width is the diffusion head's width: it applies to graphdiffvs only")
     changes = _given(
         args,
         init_weights=args.init_weights,
         num_envs=args.num_envs,
         sampling=tuple(args.set) if args.set else None,
         teacher=args.teacher,
+        width=width,
     )
     if args.init is not None and not args.init_weights:
         raise ValueError("--init needs --init-weights (the CNS release weights to start from)")
@@ -459,6 +463,9 @@ def build_parser() -> argparse.ArgumentParser:
         "decoder; cns also keeps CNS's GraphVS decoder",
     )
     q.add_argument("--num-envs", type=int, help="parallel envs (split evenly over the sets)")
+    q.add_argument(
+        "--width", type=int, help="graphdiffvs: the diffusion head's width (default 256)"
+    )
     q.add_argument(
         "--teacher",
         choices=TEACHERS,

@@ -66,6 +66,7 @@ TRAIN_FLAGS = [
 ]
 SEQUENCE_FLAGS = [
     (["--backbone", "graphdiffvs"], {"backbone": "graphdiffvs"}),
+    (["--backbone", "graphdiffvs", "--width", "128"], {"width": 128}),
     (["--init-weights", "w.pth"], {"init_weights": "w.pth", "init": "cns-encoder"}),
     (["--init-weights", "w.pth", "--init", "cns"], {"init": "cns"}),
     (["--num-envs", "6"], {"num_envs": 6}),
@@ -100,6 +101,13 @@ def test_every_flag_of_a_training_verb_reaches_its_config(tmp_path, trainers, ve
         cfg = trainers.pop()
         assert type(cfg) is config
         assert {k: getattr(cfg, k) for k in fields} == fields, words
+
+
+def test_train_sequence_refuses_a_head_width_for_graphvs(capsys, tmp_path, trainers):
+    with pytest.raises(SystemExit) as err:
+        main(["train-sequence", "--width", "128", "--out", str(tmp_path)])
+    assert err.value.code == 2 and not trainers
+    assert "applies to graphdiffvs only" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

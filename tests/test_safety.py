@@ -1,11 +1,14 @@
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from diffhead.bench import episodes
 from diffhead.control import (
     BOARD_CLEARANCE,
     VISIBILITY_MARGIN_PX,
+    Expert,
     PnPPBVS,
     VisibilityFilter,
     board_plane,
@@ -130,12 +133,24 @@ def test_filter_keeps_a_runaway_policy_in_view_and_above_the_board(twist):
 
 
 def test_filter_keeps_the_camera_on_the_printed_side():
-    # fly down through the board plane while looking at it: the tag would show its back
-    twist = [0.0, -0.3, 0.0, -0.6, 0.0, 0.0]
-    info, _, _ = _run(ConstantTwist(twist), n=4)
-    assert info["feature_loss"].all()
-    info, _, height = _run(VisibilityFilter(ConstantTwist(twist), margin_px=0.0), n=4)
-    assert height > BOARD_CLEARANCE - 1e-3  # to first order in the step
+    # the paper's point law without its plane barrier answers this half-turn goal (Set A,
+    # seed 0, episode 89) by flying the camera through the board plane: the tag shows its back
+    eps = episodes("A", 100, 0)
+    eps = replace(eps, start=eps.start[89:90], goal=eps.goal[89:90])
+    for filtered in (False, True):
+        policy = Expert(law="paper", clearance=None)
+        policy = VisibilityFilter(policy) if filtered else policy
+        env = ServoEnv(1, "A", seed=0)
+        obs = env.reset(episodes=eps)
+        least = np.inf
+        for _ in range(200):
+            obs, info = env.step(policy.act(obs))
+            least = min(least, board_plane(obs.points)[1][0])
+        if filtered:
+            assert least > BOARD_CLEARANCE - 1e-3  # to first order in the step
+            assert not info["feature_loss"][0] and info["te"][0] < 0.01
+        else:
+            assert least < 0 and info["feature_loss"][0]
 
 
 def test_filter_slows_only_twists_that_rush_a_corner_to_the_border():
