@@ -52,12 +52,18 @@ BATCHES = (1, 256)
 AOTI_POLICIES = ("regression", "diffusionvs-shortcut", "graphvs", "graphdiffvs")
 
 
+def _servo_policy(policy):
+    """The policy a `noise.py` row wraps in a `VisibilityFilter` (`@visibility`), else itself:
+    the one that compiles, exports and has `n_act`."""
+    return policy.policy if isinstance(policy, VisibilityFilter) else policy
+
+
 def planning_act_s(policy, obs, reps: int) -> list[float]:
     """Seconds of `reps` act() calls that plan: with n_act > 1 every env's queue is expired
     before each call (untimed; a corner policy keeps no other state), with n_act = 1 (the
     recurrent graph policies) every call plans anyway and the memory carries on."""
     everyone = np.ones(obs.batch_size, dtype=bool)
-    n_act = getattr(policy, "policy", policy).n_act  # a VisibilityFilter's wrapped policy's
+    n_act = _servo_policy(policy).n_act
     times = []
     for _ in range(reps):
         if n_act > 1:
@@ -96,29 +102,30 @@ def main() -> None:
     for b in BATCHES:
         runners = {}
         for name in POLICIES:
-            base = name.removesuffix("@visibility")
-            wrap = VisibilityFilter if base != name else lambda policy: policy
-            eager = make_policy(base)
+            eager = make_policy(name)
             obs = ServoEnv(b, "A", board=as_board(eager.board), seed=3).reset()
-            runners[(name, "eager")] = (wrap(eager), obs)
-            compiled = make_policy(base)
+            runners[(name, "eager")] = (eager, obs)
+            compiled = make_policy(name)
             t = time.perf_counter()
-            compiled.compile(b)
+            _servo_policy(compiled).compile(b)
             one_off[f"{name}/compile/{b}"] = time.perf_counter() - t
-            runners[(name, "compiled")] = (wrap(compiled), obs)
+            runners[(name, "compiled")] = (compiled, obs)
             if args.aoti and b == 1 and name in AOTI_POLICIES:
-                aoti = make_policy(base)
+                aoti = make_policy(name)
                 t = time.perf_counter()
-                aoti.compile(b, backend="aoti")
-                backend = aoti.compiled.backend
+                backend = _servo_policy(aoti).compile(b, backend="aoti").compiled.backend
                 one_off[f"{name}/compile-{backend}/{b}"] = time.perf_counter() - t
                 path = backend if backend == "aoti" else "aoti-fell-back-to-jit"
-                runners[(name, path)] = (wrap(aoti), obs)
-            if eager.encoder.config()["type"] == "corners":
+                runners[(name, path)] = (aoti, obs)
+            torch_policy = _servo_policy(eager)
+            if torch_policy.encoder.config()["type"] == "corners":
                 t = time.perf_counter()
-                onnx_policy = OnnxPolicy(eager.export_onnx(tmp / f"{base}.onnx"), threads=1)
+                path = torch_policy.export_onnx(tmp / f"{len(runners)}.onnx")
+                onnx_policy = OnnxPolicy(path, threads=1)
                 one_off[f"{name}/export/{b}"] = time.perf_counter() - t
-                runners[(name, "onnx")] = (wrap(onnx_policy), obs)
+                if isinstance(eager, VisibilityFilter):  # the same filter behind the export
+                    onnx_policy = VisibilityFilter(onnx_policy, board=eager.board)
+                runners[(name, "onnx")] = (onnx_policy, obs)
         reps = args.reps if b == 1 else max(20, args.reps // 10)
         for (name, path), ms in interleaved_act_ms(runners, reps, args.rounds).items():
             results.append({"policy": name, "batch": b, "path": path, "act_ms": ms})

@@ -32,6 +32,13 @@ from diffhead.control.pnp import board_points
 from diffhead.obs import ServoObs
 
 
+def _check_number(name: str, value: object, what: str, positive: bool) -> None:
+    """ValueError naming `name` unless value is a finite int or float, >= 0 (> 0 if positive)."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and np.isfinite(value) and (value > 0 if positive else value >= 0)):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+
+
 class VisibilityFilter:
     """Wrap `policy` (anything with `reset(mask=None)` and `act(obs) -> (B, 6)`) so that its
     twists keep the tag in view and the camera on the board's printed side.
@@ -73,19 +80,10 @@ class VisibilityFilter:
             raise TypeError(
                 f"policy must have reset(mask=None) and act(obs), got {type(policy).__name__}"
             )
-        for name, value in (("margin_px", margin_px), ("rate", rate)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"{name} must be a number, got {value!r}")
-        if not (np.isfinite(margin_px) and margin_px >= 0):
-            raise ValueError(f"margin_px must be pixels >= 0, got {margin_px!r}")
-        if not (np.isfinite(rate) and rate > 0):
-            raise ValueError(f"rate must be a finite number > 0 (1/s), got {rate!r}")
-        if clearance is not None and (
-            isinstance(clearance, bool)
-            or not isinstance(clearance, (int, float))
-            or not (np.isfinite(clearance) and clearance >= 0)
-        ):
-            raise ValueError(f"clearance must be None or metres >= 0, got {clearance!r}")
+        _check_number("margin_px", margin_px, "pixels >= 0", positive=False)
+        _check_number("rate", rate, "a number > 0 (1/s)", positive=True)
+        if clearance is not None:
+            _check_number("clearance", clearance, "None or metres >= 0", positive=False)
         self.policy = policy
         self._board = as_board(board if board is not None else getattr(policy, "board", None))
         self._corners = self._board.corners  # (N, 3) board frame, computed once

@@ -110,9 +110,11 @@ class ServoEnv:
             raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
         if not isinstance(max_lost_frames, (int, np.integer)) or max_lost_frames < 1:
             raise ValueError(f"max_lost_frames must be an int >= 1, got {max_lost_frames!r}")
-        if isinstance(hard_turns, bool) or not isinstance(hard_turns, (int, float)):
-            raise ValueError(f"hard_turns must be a probability in [0, 1), got {hard_turns!r}")
-        if not 0.0 <= hard_turns < 1.0:
+        if (
+            isinstance(hard_turns, bool)
+            or not isinstance(hard_turns, (int, float))
+            or not 0.0 <= hard_turns < 1.0
+        ):
             raise ValueError(f"hard_turns must be a probability in [0, 1), got {hard_turns!r}")
         self.num_envs, self.n_obs = int(num_envs), int(n_obs)
         self.hard_turns = float(hard_turns)
