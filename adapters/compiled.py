@@ -218,7 +218,8 @@ def _jit(graph: nn.Module, example: tuple[torch.Tensor, ...]):
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit.freeze: still the fast path
         frozen = torch.jit.freeze(torch.jit.trace(graph, example))
-        return torch.jit.optimize_for_inference(frozen)
+        # its forward itself: the module's __call__ would add Python hook dispatch per call
+        return torch.jit.optimize_for_inference(frozen).forward
 
 
 def _aoti(graph: nn.Module, example: tuple[torch.Tensor, ...]):

@@ -110,6 +110,9 @@ class OnnxPolicy:
         expect: a ServoPolicy the file must have been exported from (same config, sampling
             plan and weights); ValueError naming what differs otherwise.
         threads: onnxruntime intra-op threads (1: one core, the latency setting).
+
+    Its `board` is the exported policy's board config, which a `VisibilityFilter` in front
+    of it reads, as it reads a `ServoPolicy`'s.
     """
 
     def __init__(
@@ -136,8 +139,9 @@ class OnnxPolicy:
         self.dtype = getattr(torch, meta["diffhead.dtype"])
         from diffhead.backbones.corners import CornerEncoder
 
-        encoder = json.loads(meta["diffhead.policy"])["encoder"]
-        self._observe = CornerEncoder.from_config(encoder).estimate_pose  # PnP pose if it has one
+        config = json.loads(meta["diffhead.policy"])
+        self.board = config["board"]  # the exported policy's board config (None: one 0.2 m tag)
+        self._observe = CornerEncoder.from_config(config["encoder"]).estimate_pose  # PnP pose
         self.generator = torch.Generator().manual_seed(self.seed)
         from .policy import ActionQueue
 

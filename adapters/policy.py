@@ -285,6 +285,10 @@ class ServoPolicy(nn.Module):
         if backend not in BACKENDS:
             raise ValueError(f"unknown compile backend {backend!r}; valid: {', '.join(BACKENDS)}")
         self.compiled = compile_plan(self, batch_size, self._dtype(), backend)
+        # a weight whose dtype tells each act() whether the policy was cast since (casts
+        # change a parameter's data in place; walking every parameter per act() costs more),
+        # kept outside the module tree so it is no parameter of the policy's
+        self.__dict__["_dtype_probe"] = next(iter(self.decoder.parameters()), None)
         return self
 
     def _check_compiled(self, batch: int) -> None:
@@ -294,9 +298,10 @@ class ServoPolicy(nn.Module):
                 f"this policy was compiled for batch_size={c.batch_size}, got {batch} envs; "
                 f"call policy.compile({batch}) or compile(None)"
             )
-        if self._dtype() != c.dtype:
+        probe = self._dtype_probe
+        if probe is not None and probe.dtype != c.dtype:
             raise ValueError(
-                f"this policy was compiled for {c.dtype}, its weights are now {self._dtype()}; "
+                f"this policy was compiled for {c.dtype}, its weights are now {probe.dtype}; "
                 "call policy.compile() again"
             )
         head = getattr(self.decoder, "head", None)

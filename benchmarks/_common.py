@@ -8,6 +8,7 @@ import os
 import platform
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,14 @@ def median_ms(fn, reps: int, warmup: int = 5) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return 1e3 * statistics.median(times)
+
+
+def two_views(obs):
+    """(obs, obs with its current corners moved by 1e-9) for timing act() on a fixed scene:
+    timed calls alternate between them, so that no call sees the view of the call before it,
+    as in a servo loop whose view changes every step (`control.pnp.board_poses` keeps its last
+    solve, and a repeated view would time that memo instead of a PnP)."""
+    return obs, replace(obs, current=obs.current + 1e-9)
 
 
 def markdown_table(header: list[str], rows: list[list]) -> str:

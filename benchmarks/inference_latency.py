@@ -7,7 +7,8 @@ encoder stays eager in front of its traced sample-and-decode), "onnx" (`export_o
 (`policy.compile(1, backend="aoti")`, tens of seconds per compile) for the policies in
 AOTI_POLICIES at batch 1.
 Each timed call is an act() that plans a new chunk (see `planning_act_s`), at batch 1 and 256,
-on fixed Set-A observations; medians over `--reps` calls, timed in `--rounds` rounds that
+on fixed Set-A observations (two that alternate, so that no call repeats the view of the one
+before it, as in a servo loop); medians over `--reps` calls, timed in `--rounds` rounds that
 visit every policy and path in turn (`interleaved_act_ms`). Ratios to the regression policy of
 the same family (corner: `regression`; graph: `graphvs`) are taken on the same path in this run.
 A row may be a `noise.py` row name (`diffusionvs-shortcut-pnp-abc@samples=8`: 8 draws averaged;
@@ -29,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import markdown_table, write_result
+from _common import markdown_table, two_views, write_result
 from noise import make_policy
 
 from diffhead.adapters.deploy import OnnxPolicy
@@ -58,16 +59,18 @@ def _servo_policy(policy):
     return policy.policy if isinstance(policy, VisibilityFilter) else policy
 
 
-def planning_act_s(policy, obs, reps: int) -> list[float]:
-    """Seconds of `reps` act() calls that plan: with n_act > 1 every env's queue is expired
-    before each call (untimed; a corner policy keeps no other state), with n_act = 1 (the
-    recurrent graph policies) every call plans anyway and the memory carries on."""
-    everyone = np.ones(obs.batch_size, dtype=bool)
+def planning_act_s(policy, views, reps: int) -> list[float]:
+    """Seconds of `reps` act() calls that plan, alternating between the two observations
+    `views` (`_common.two_views`): with n_act > 1 every env's queue is expired before each
+    call (untimed; a corner policy keeps no other state), with n_act = 1 (the recurrent graph
+    policies) every call plans anyway and the memory carries on."""
+    everyone = np.ones(views[0].batch_size, dtype=bool)
     n_act = _servo_policy(policy).n_act
     times = []
-    for _ in range(reps):
+    for i in range(reps):
         if n_act > 1:
             policy.reset(everyone)
+        obs = views[i % 2]
         t = time.perf_counter()
         policy.act(obs)
         times.append(time.perf_counter() - t)
@@ -79,13 +82,13 @@ def interleaved_act_ms(runners: dict, reps: int, rounds: int, warmup: int = 20) 
     rounds that visit every runner in turn: a slow spell of the machine then lands on every
     policy and path alike, so the ratios of one run compare like with like."""
     times = {key: [] for key in runners}
-    for policy, obs in runners.values():
+    for policy, views in runners.values():
         policy.reset()
-        planning_act_s(policy, obs, warmup)
+        planning_act_s(policy, views, warmup)
     per_round = max(1, reps // rounds)
     for _ in range(rounds):
-        for key, (policy, obs) in runners.items():
-            times[key] += planning_act_s(policy, obs, per_round)
+        for key, (policy, views) in runners.items():
+            times[key] += planning_act_s(policy, views, per_round)
     return {key: 1e3 * statistics.median(t) for key, t in times.items()}
 
 
@@ -103,7 +106,7 @@ def main() -> None:
         runners = {}
         for name in POLICIES:
             eager = make_policy(name)
-            obs = ServoEnv(b, "A", board=as_board(eager.board), seed=3).reset()
+            obs = two_views(ServoEnv(b, "A", board=as_board(eager.board), seed=3).reset())
             runners[(name, "eager")] = (eager, obs)
             compiled = make_policy(name)
             t = time.perf_counter()
@@ -124,7 +127,7 @@ def main() -> None:
                 onnx_policy = OnnxPolicy(path, threads=1)
                 one_off[f"{name}/export/{b}"] = time.perf_counter() - t
                 if isinstance(eager, VisibilityFilter):  # the same filter behind the export
-                    onnx_policy = VisibilityFilter(onnx_policy, board=eager.board)
+                    onnx_policy = VisibilityFilter(onnx_policy)
                 runners[(name, "onnx")] = (onnx_policy, obs)
         reps = args.reps if b == 1 else max(20, args.reps // 10)
         for (name, path), ms in interleaved_act_ms(runners, reps, args.rounds).items():

@@ -107,19 +107,26 @@ class ServoObs:
             value = getattr(self, f.name)
             if value is None or f.name == "valid":
                 continue
-            dtype = np.asarray(value).dtype
-            if dtype.kind not in "iuf":
-                raise ValueError(f"ServoObs.{f.name} must hold real numbers, got dtype {dtype}")
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"ServoObs.{f.name} contains NaN or inf")
-            if f.name in ("current", "desired") and np.size(value):
-                peak = float(np.abs(np.asarray(value, dtype=np.float64)).max())  # int64 min too
-                if peak > MAX_NORMALIZED:
-                    raise ValueError(
-                        f"ServoObs.{f.name} holds |x| = {peak:g}, beyond {MAX_NORMALIZED:g}: a "
-                        "normalized coordinate is tan(angle off the optical axis), and no "
-                        "image shows a point that far off it"
-                    )
+            array = np.asarray(value)
+            if array.dtype.kind not in "iuf":
+                raise ValueError(
+                    f"ServoObs.{f.name} must hold real numbers, got dtype {array.dtype}"
+                )
+            if f.name not in ("current", "desired") or not array.size:
+                if not np.isfinite(array).all():
+                    raise ValueError(f"ServoObs.{f.name} contains NaN or inf")
+                continue
+            if array.dtype.kind != "f":
+                array = array.astype(np.float64)  # |int64 min| overflows in its own dtype
+            peak = float(np.abs(array).max())  # NaN and inf fail the bound too: one pass
+            if not peak <= MAX_NORMALIZED:
+                if not np.isfinite(array).all():
+                    raise ValueError(f"ServoObs.{f.name} contains NaN or inf")
+                raise ValueError(
+                    f"ServoObs.{f.name} holds |x| = {peak:g}, beyond {MAX_NORMALIZED:g}: a "
+                    "normalized coordinate is tan(angle off the optical axis), and no "
+                    "image shows a point that far off it"
+                )
         mask = np.asarray(self.valid).dtype
         if mask.kind != "b":
             raise ValueError(

@@ -69,6 +69,10 @@ def test_a_compiled_policy_refuses_another_batch_size_dtype_or_sampling_plan(
         policy.act(obs2)
     policy.compile(2)  # compiled again in float64: runs
     assert policy.act(obs2).shape == (2, 6)
+    policy.decoder.float()  # a cast of the decoder alone is seen too
+    with pytest.raises(ValueError, match="compiled for torch.float64, its weights are now"):
+        policy.act(obs2)
+    policy.double()
     assert policy.compile(None).compiled is None  # back to the eager path
     policy.reset()  # another batch size starts new episodes
     assert policy.act(obs).shape == (3, 6)

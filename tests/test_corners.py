@@ -115,6 +115,30 @@ def test_pnp_pose_encoder_reads_the_corners_not_the_privileged_pose():
     assert not np.allclose(plain.act(wrong), plain.act(exact))  # the true-pose encoder reads it
 
 
+def test_board_poses_serves_a_repeated_view_from_its_last_call(monkeypatch):
+    from diffhead.control import pnp
+    from diffhead.sim import ServoEnv
+    from diffhead.sim.board import as_board
+
+    corners = as_board(None).corners
+    with ServoEnv(num_envs=3, observation="detector", seed=2) as env:
+        obs = env.reset(seed=2)
+    x, valid = obs.current[:, -1], obs.valid
+    first = pnp.board_poses(x, valid, corners)
+    solves = []
+    solve = pnp._solve_board_poses
+    monkeypatch.setattr(pnp, "_solve_board_poses", lambda *a: solves.append(1) or solve(*a))
+    again = pnp.board_poses(x.copy(), valid.copy(), corners)  # same bytes: no second solve
+    assert solves == [] and all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    again[0][:] = 0.0  # a caller's edits never reach the next caller
+    np.testing.assert_array_equal(pnp.board_poses(x, valid, corners)[0], first[0])
+    moved = x.copy()
+    moved[0, 0, 0] += 1e-9  # any other view is solved
+    other = pnp.board_poses(moved, valid, corners)
+    assert solves == [1] and not np.array_equal(other[0][0], first[0][0])
+    np.testing.assert_array_equal(other[0][1:], first[0][1:])
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [

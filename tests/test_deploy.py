@@ -57,12 +57,16 @@ def test_the_visibility_filter_behind_onnx_gives_the_torch_twists(tmp_path, roll
     onnx_policy = OnnxPolicy(policy.export_onnx(tmp_path / "p.onnx"), expect=policy)
     torch_twists = rollout(VisibilityFilter(policy), 4)
     np.testing.assert_allclose(
-        rollout(VisibilityFilter(onnx_policy, board=policy.board), 4),
+        rollout(VisibilityFilter(onnx_policy), 4),  # the file's board: the policy's
         torch_twists,
         atol=1e-5,
         rtol=0,
     )
     assert not np.allclose(torch_twists, rollout(policy, 4))  # an untrained policy rushes out
+    small = {"rows": 1, "cols": 1, "tag_size": 0.1, "gap": 0.05, "first_id": 0}
+    on_small = type(policy)(policy.encoder, policy.decoder, n_act=2, board=small)
+    exported = OnnxPolicy(on_small.export_onnx(tmp_path / "small.onnx"))
+    assert exported.board == small and VisibilityFilter(exported).board == small
 
 
 def test_a_file_from_another_policy_or_sampling_plan_is_refused(tmp_path, tiny_policy):

@@ -18,6 +18,9 @@ from diffhead.adapters import ServoPolicy
         ({"current": np.full((2, 1, 4, 2), "a")}, "ServoObs.current must hold real numbers"),
         ({"desired": np.full((2, 4, 2), 1e20)}, "ServoObs.desired holds .* beyond 1e"),
         ({"current": np.full((2, 1, 4, 2), -(2**63))}, "ServoObs.current holds .* beyond 1e"),
+        ({"current": np.full((2, 1, 4, 2), np.nan)}, "ServoObs.current contains NaN or inf"),
+        ({"desired": np.full((2, 4, 2), -np.inf)}, "ServoObs.desired contains NaN or inf"),
+        ({"pose": np.full((2, 4, 4), np.nan)}, "ServoObs.pose contains NaN or inf"),
     ],
 )
 def test_servo_obs_validate_refuses_a_missing_or_cast_mask_and_non_numbers(

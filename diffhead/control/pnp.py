@@ -20,8 +20,27 @@ def board_poses(
     in its own frame (z = 0 plane, metres). The pose is solved with planar IPPE on every valid
     corner (at least 4), then refined by Levenberg-Marquardt on the reprojection error.
     Returns T_cb (B, 4, 4) (board frame -> camera frame; identity where unsolved) and
-    solved (B,) bool.
+    solved (B,) bool. A call with the same inputs as the one before returns copies of its
+    result without solving again (an exact comparison of the bytes).
     """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    valid = np.ascontiguousarray(valid, dtype=bool)
+    corners = np.ascontiguousarray(corners, dtype=np.float64)
+    key = (x.shape, corners.shape, x.tobytes(), valid.tobytes(), corners.tobytes())
+    if _LAST_CALL.get("key") != key:
+        T_cb, solved = _solve_board_poses(x, valid, corners)
+        _LAST_CALL.update(key=key, T_cb=T_cb, solved=solved)
+    return _LAST_CALL["T_cb"].copy(), _LAST_CALL["solved"].copy()
+
+
+_LAST_CALL: dict = {}
+"""The inputs and result of the last `board_poses` call: a pose encoder and the visibility
+filter solve the same view in one control step, and the second gets the first's result."""
+
+
+def _solve_board_poses(
+    x: np.ndarray, valid: np.ndarray, corners: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     cv2 = require("cv2")
     B = valid.shape[0]
     T_cb, solved = np.tile(np.eye(4), (B, 1, 1)), np.zeros(B, dtype=bool)

@@ -47,8 +47,8 @@ class VisibilityFilter:
         policy: the servo policy whose twists are filtered (`ServoPolicy`, `OnnxPolicy`, a
             classical controller, ...).
         board: the TagBoard (object, config dict or preset name) the corners belong to;
-            default the policy's `board`, else one 0.2 m tag (an `OnnxPolicy` carries no
-            board: pass yours, as the depths come from its size).
+            default the policy's `board` (an `OnnxPolicy` has its exported policy's), else
+            one 0.2 m tag. The depths come from its size: a wrong tag size misjudges them.
         camera: the `sim.Camera` whose image the corners are kept in (its size and
             intrinsics; the corners of a `ServoObs` are normalized by it). Default `Camera()`.
         margin_px: the border band (px) no corner may enter (`VISIBILITY_MARGIN_PX`).
