@@ -226,6 +226,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     name = args.controller or Path(str(args.checkpoint)).name
     name += f"-samples{args.samples}" if args.samples is not None else ""
     name += "-visibility" if args.visibility_filter else ""
+    name += f"-steps{args.max_steps}" if args.max_steps is not None else ""
     report = evaluate(
         policy,
         args.set,
@@ -233,6 +234,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         observation=args.observation,
         board=args.board,
+        max_steps=args.max_steps,
         render=args.render or None,  # deprecated spellings, mapped by the world
         pixel_noise=args.pixel_noise or None,
     )
@@ -515,6 +517,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="pass the twists through control.VisibilityFilter (corners kept 10 px inside "
         "the image, the camera 0.2 m above the board)",
+    )
+    e.add_argument(
+        "--max-steps",
+        type=int,
+        help="control steps per episode before the timeout (default control.defaults."
+        "MAX_STEPS, 200: 10 s; every table uses it)",
     )
     e.add_argument("--out", help="report JSON (default eval_out/eval-<name>-<set>-<obs>.json)")
     e.add_argument("--plot", help="also write the report's PNG here")

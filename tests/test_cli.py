@@ -154,8 +154,12 @@ def test_eval_averages_draws_and_filters_twists_when_asked(tmp_path, monkeypatch
     out = tmp_path / "eval_out" / name
     policy = json.loads(out.read_text())["config"]["policy"]
     assert policy.startswith("VisibilityFilter(ServoPolicy(") and "margin_px=10.0" in policy
+    main(["eval", "--controller", "pbvs", "--trials", "2", "--max-steps", "3"])
+    report = json.loads((tmp_path / "eval_out" / "eval-pbvs-steps3-A-exact.json").read_text())
+    assert report["config"]["max_steps"] == 3 and max(report["episodes"]["steps"]) == 3
     for bad, match in (
         (["--samples", "0"], "samples must be an int"),
+        (["--max-steps", "0"], "max_steps must be an int >= 1"),
         (["--checkpoint", "regression", "--samples", "2"], "averages draws of a diffusion head"),
     ):
         with pytest.raises(SystemExit) as err:
