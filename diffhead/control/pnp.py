@@ -27,10 +27,11 @@ def board_poses(
     valid = np.ascontiguousarray(valid, dtype=bool)
     corners = np.ascontiguousarray(corners, dtype=np.float64)
     key = (x.shape, corners.shape, x.tobytes(), valid.tobytes(), corners.tobytes())
-    if _LAST_CALL.get("key") != key:
-        T_cb, solved = _solve_board_poses(x, valid, corners)
-        _LAST_CALL.update(key=key, T_cb=T_cb, solved=solved)
-    return _LAST_CALL["T_cb"].copy(), _LAST_CALL["solved"].copy()
+    last = _LAST_CALL.get("call")  # (inputs, T_cb, solved), read and written as one tuple
+    if last is None or last[0] != key:
+        last = (key, *_solve_board_poses(x, valid, corners))
+        _LAST_CALL["call"] = last
+    return last[1].copy(), last[2].copy()
 
 
 _LAST_CALL: dict = {}
