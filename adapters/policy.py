@@ -407,8 +407,10 @@ class ServoPolicy(nn.Module):
         )
 
     @classmethod
-    def load(cls, name_or_path: str | os.PathLike) -> ServoPolicy:
+    def load(cls, name_or_path: str | os.PathLike, *, n_act: int | None = None) -> ServoPolicy:
         """Load a checkpoint by path, or a shipped one by name (`shipped_checkpoints()`).
+
+        n_act: twists executed per plan, in place of the checkpoint's (1 .. its horizon).
 
         A bare name (a str with no path separator, e.g. "regression") that names a shipped
         checkpoint always loads the shipped one, so a stray `./regression.json` in the current
@@ -432,6 +434,10 @@ class ServoPolicy(nn.Module):
                     f"{str(name_or_path)!r}; shipped: {', '.join(shipped) or 'none'}"
                 )
         tensors, cfg, source = read_checkpoint(name_or_path)
+        if n_act is not None:
+            if isinstance(n_act, bool) or not isinstance(n_act, int):
+                raise ValueError(f"n_act must be an int, got {n_act!r}")
+            cfg = {**cfg, "n_act": n_act}
         with naming_file(source):  # every error of a bad file names the file
             policy = cls.from_config(cfg)
         with naming_file(checkpoint_paths(name_or_path)[0]):

@@ -203,13 +203,14 @@ def _load_policy(args: argparse.Namespace):
     from diffhead.control import VisibilityFilter, make_controller
 
     if args.controller:
-        if args.samples is not None:
-            raise ValueError("--samples applies to a diffusion --checkpoint, not a controller")
+        for flag, value in (("--samples", args.samples), ("--n-act", args.n_act)):
+            if value is not None:
+                raise ValueError(f"{flag} applies to a --checkpoint, not a controller")
         policy = make_controller(args.controller, board=args.board)
     else:
         from diffhead.adapters import ServoPolicy
 
-        policy = ServoPolicy.load(args.checkpoint)
+        policy = ServoPolicy.load(args.checkpoint, n_act=args.n_act)
         if args.samples is not None:
             if not hasattr(policy.decoder, "samples"):
                 raise ValueError(f"--samples: a {type(policy.decoder).__name__} draws no samples")
@@ -225,6 +226,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     policy = _load_policy(args)
     name = args.controller or Path(str(args.checkpoint)).name
     name += f"-samples{args.samples}" if args.samples is not None else ""
+    name += f"-nact{args.n_act}" if args.n_act is not None else ""
     name += "-visibility" if args.visibility_filter else ""
     name += f"-steps{args.max_steps}" if args.max_steps is not None else ""
     report = evaluate(
@@ -511,6 +513,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="a diffusion checkpoint's plan as the mean of this many draws "
         "(DiffusionDecoder.samples; default 1)",
+    )
+    e.add_argument(
+        "--n-act",
+        type=int,
+        help="a checkpoint's twists executed per plan (default the checkpoint's)",
     )
     e.add_argument(
         "--visibility-filter",

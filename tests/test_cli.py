@@ -154,20 +154,25 @@ def test_eval_averages_draws_and_filters_twists_when_asked(tmp_path, monkeypatch
     out = tmp_path / "eval_out" / name
     policy = json.loads(out.read_text())["config"]["policy"]
     assert policy.startswith("VisibilityFilter(ServoPolicy(") and "margin_px=10.0" in policy
+    main(argv + ["--n-act", "2", "--max-steps", "3"])
+    name = "eval-diffusionvs-shortcut-pnp-abc-nact2-steps3-A-exact.json"
+    assert "n_act=2" in json.loads((tmp_path / "eval_out" / name).read_text())["config"]["policy"]
     main(["eval", "--controller", "pbvs", "--trials", "2", "--max-steps", "3"])
     report = json.loads((tmp_path / "eval_out" / "eval-pbvs-steps3-A-exact.json").read_text())
     assert report["config"]["max_steps"] == 3 and max(report["episodes"]["steps"]) == 3
     for bad, match in (
         (["--samples", "0"], "samples must be an int"),
         (["--max-steps", "0"], "max_steps must be an int >= 1"),
+        (["--n-act", "9"], "n_act must be in [1, horizon=8]"),
         (["--checkpoint", "regression", "--samples", "2"], "averages draws of a diffusion head"),
     ):
         with pytest.raises(SystemExit) as err:
             main(argv + bad)
         assert err.value.code == 2 and match in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["eval", "--controller", "pbvs", "--samples", "2"])
-    assert "not a controller" in capsys.readouterr().err
+    for flag in ("--samples", "--n-act"):
+        with pytest.raises(SystemExit):
+            main(["eval", "--controller", "pbvs", flag, "2"])
+        assert f"{flag} applies to a --checkpoint, not a controller" in capsys.readouterr().err
 
 
 def test_compare_help_offers_no_backbone_choice():

@@ -281,3 +281,18 @@ def test_load_refuses_a_config_that_is_not_a_policy(tmp_path):
     head.save(tmp_path / "head")
     with pytest.raises(ValueError, match="not a policy config"):
         ServoPolicy.load(tmp_path / "head")
+
+
+def test_load_can_execute_another_number_of_twists_per_plan():
+    plan_each_step = ServoPolicy.load("diffusionvs-shortcut-pnp-abc")
+    assert plan_each_step.n_act == 1 and plan_each_step.horizon == 8
+    two = ServoPolicy.load("diffusionvs-shortcut-pnp-abc", n_act=2)
+    assert two.n_act == 2 and "n_act=2" in repr(two)
+    assert two.config() == {**plan_each_step.config(), "n_act": 2}
+    for bad, match in (
+        (0, r"n_act must be an int in \[1, "),
+        (9, r"\[1, horizon=8\]"),
+        (True, "int"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            ServoPolicy.load("diffusionvs-shortcut-pnp-abc", n_act=bad)
