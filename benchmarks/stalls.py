@@ -7,7 +7,7 @@ which rows. A miss that ends at the same place with twice the steps is a wrong f
 not a slow approach; a miss shared by a learned and a classical row is one the corners
 themselves make hard (both read the same detected corners, the goal view's included).
 
-    python benchmarks/stalls.py          # -> results/stalls.json (about 15 min on one core)
+    python benchmarks/stalls.py          # -> results/stalls.json (about 6 min on one core)
 """
 
 from __future__ import annotations
