@@ -5,11 +5,14 @@ twist (camera frame, linear first, m/s and rad/s) to your arm's velocity control
 Camera to your calibrated intrinsics. Here a PyBullet render stands in for the camera and the
 twist is integrated into a simulated pose, so the script runs anywhere:
 
-    python examples/real_camera.py [--steps 200] [--checkpoint diffusionvs] [--visibility-filter]
+    python examples/real_camera.py [--steps 200] [--checkpoint diffusionvs] [--samples K]
+        [--visibility-filter]
 
 `--visibility-filter` passes the twists through `control.VisibilityFilter`, which keeps every
 corner 10 px inside the image and the camera 0.2 m above the board, from the detected corners
-alone: the setting for goals turned far from the start.
+alone: the setting for goals turned far from the start. `--samples 8` plans with the mean of 8
+draws; with `--checkpoint diffusionvs-shortcut-pnp-abc` and the filter it is the README's
+setting for Sets B and C.
 """
 
 from __future__ import annotations
@@ -30,11 +33,14 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="diffusionvs")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--episode", type=int, default=0, help="which frozen Set-A episode")
+    ap.add_argument("--samples", type=int, help="plan with the mean of K draws")
     ap.add_argument("--visibility-filter", action="store_true")
     args = ap.parse_args()
 
     camera, board = Camera(), TagBoard()  # your intrinsics and your tag (0.2 m, id 0)
     policy = ServoPolicy.load(args.checkpoint)
+    if args.samples is not None:
+        policy.decoder.samples = args.samples  # ValueError for a decoder that draws no samples
     if args.visibility_filter:
         policy = VisibilityFilter(policy, board=board, camera=camera)
     scene = PyBulletScene(board, camera)  # stands in for the camera
