@@ -421,6 +421,8 @@ class ServoPolicy(nn.Module):
         past the bounds of `diffhead._checks`, mismatched weights) is a ValueError whose
         message starts with the file's path; nothing is allocated before the sizes are checked.
         """
+        if n_act is not None:  # the caller's argument, refused before any file is read
+            check_size("n_act", n_act, 1, MAX_HORIZON)
         shipped_name = _shipped_name(name_or_path)
         if shipped_name is not None:
             folder = resources.files("diffhead") / "checkpoints"
@@ -434,9 +436,7 @@ class ServoPolicy(nn.Module):
                     f"{str(name_or_path)!r}; shipped: {', '.join(shipped) or 'none'}"
                 )
         tensors, cfg, source = read_checkpoint(name_or_path)
-        if n_act is not None:
-            if isinstance(n_act, bool) or not isinstance(n_act, int):
-                raise ValueError(f"n_act must be an int, got {n_act!r}")
+        if n_act is not None:  # the file's horizon bounds it further, in from_config
             cfg = {**cfg, "n_act": n_act}
         with naming_file(source):  # every error of a bad file names the file
             policy = cls.from_config(cfg)

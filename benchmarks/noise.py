@@ -25,7 +25,7 @@ import numpy as np
 from _common import markdown_table, write_result
 
 from diffhead.adapters import ServoPolicy
-from diffhead.bench import episodes, evaluate
+from diffhead.bench import Report, episodes, evaluate
 from diffhead.bench.failures import failure_table
 from diffhead.control import CONTROLLERS, VisibilityFilter, make_controller
 
@@ -84,16 +84,24 @@ def make_policy(name: str):
     return VisibilityFilter(policy) if filtered else policy
 
 
-def cell(name: str, set_name: str, observation: str, trials: int, seed: int) -> dict:
-    report = evaluate(
+def run_row(
+    name: str, set_name: str, observation: str, trials: int, seed: int, max_steps=None
+) -> Report:
+    """The `evaluate` report of row `name` on one set, every episode's trace kept."""
+    return evaluate(
         make_policy(name),
         set_name,
         trials=trials,
         seed=seed,
         observation=observation,
+        max_steps=max_steps,
         traces=trials,
         progress=False,
     )
+
+
+def cell(name: str, set_name: str, observation: str, trials: int, seed: int) -> dict:
+    report = run_row(name, set_name, observation, trials, seed)
     return {
         "sr": report.sr,
         "sr_paper": report.sr_paper,

@@ -17,9 +17,8 @@ import argparse
 import numpy as np
 import torch
 from _common import markdown_table, write_result
-from noise import make_policy
+from noise import run_row
 
-from diffhead.bench import evaluate
 from diffhead.control.defaults import MAX_STEPS
 
 ROWS = ("diffusionvs-shortcut-pnp-abc@samples=8@visibility", "pnp-hybrid", "pnp-pbvs")
@@ -28,16 +27,7 @@ CHECKPOINTS = (50, 100, 150, 200)
 
 
 def misses(name: str, set_name: str, trials: int, seed: int, max_steps: int) -> dict:
-    report = evaluate(
-        make_policy(name),
-        set_name,
-        trials=trials,
-        seed=seed,
-        observation="detector",
-        max_steps=max_steps,
-        traces=trials,
-        progress=False,
-    )
+    report = run_row(name, set_name, "detector", trials, seed, max_steps)
     failed = np.flatnonzero(~report.success())
     te = report.traces["te"]
     return {

@@ -162,14 +162,13 @@ def project_twist(
     """
     xi = np.array(xi, dtype=np.float64)
     norm2 = np.einsum("bki,bki->bk", a, a)
-    short = np.where(norm2 > 0, b - np.einsum("bki,bi->bk", a, xi), 0.0)
-    rows = np.flatnonzero((short > tol).any(axis=-1))
+    gap = np.where(norm2 > 0, b - np.einsum("bki,bi->bk", a, xi), 0.0)
+    rows = np.flatnonzero((gap > tol).any(axis=-1))
     if rows.size == 0:
         return xi
-    a, b, x, norm2 = a[rows], b[rows], xi[rows], norm2[rows]
-    inv = np.where(norm2 > 0, 1.0 / np.where(norm2 > 0, norm2, 1.0), 0.0)
+    a, b, x, norm2, gap = a[rows], b[rows], xi[rows], norm2[rows], gap[rows]
+    inv = np.divide(1.0, norm2, out=np.zeros_like(norm2), where=norm2 > 0)
     lam = np.zeros(b.shape)
-    gap = np.where(norm2 > 0, b - np.einsum("bki,bi->bk", a, x), 0.0)
     for _ in range(max_sweeps):
         if np.all(gap <= tol):
             break
