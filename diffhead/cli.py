@@ -48,6 +48,7 @@ _ONLINE_ONLY = (
     "with_pose_error",
     "rotation_error",
     "hard_turns",
+    "observed_teacher_radius",
     "static",
     "no_error_features",
     "prediction",
@@ -118,6 +119,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         with_pose_error=args.with_pose_error,
         rotation_error=args.rotation_error,
         hard_turns=args.hard_turns,
+        observed_teacher_radius=args.observed_teacher_radius,
         static=args.static,
     )
     if args.no_error_features:
@@ -411,6 +413,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="P",
         help="probability that a training goal is redrawn until turned over 150 deg (default 0)",
+    )
+    t.add_argument(
+        "--observed-teacher-radius",
+        type=float,
+        default=None,
+        metavar="M",
+        help="label states truly within M metres of the goal by the expert law on the PnP "
+        "estimate of the observed corners, as pnp-hybrid acts (default 0: off)",
     )
     t.add_argument(
         "--static", action="store_true", default=None, help="static dataset baseline (Table V)"

@@ -54,6 +54,7 @@ TRAIN_FLAGS = [
         {"with_pose": True, "with_pose_error": True, "rotation_error": "sin"},
     ),
     (["--hard-turns", "0.25"], {"hard_turns": 0.25}),
+    (["--observed-teacher-radius", "0.03"], {"observed_teacher_radius": 0.03}),
     (["--static", "--epochs", "3"], {"static": True, "epochs": 3}),
     (["--no-error-features"], {"with_error": False}),
     (["--prediction", "velocity"], {"prediction": "velocity"}),

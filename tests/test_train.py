@@ -16,6 +16,7 @@ import torch
 
 from diffhead.adapters import ServoPolicy
 from diffhead.bench import evaluate
+from diffhead.control import PnPPBVS
 from diffhead.sim import Episodes, ServoEnv
 from diffhead.sim.rollout import SUCCESS_RE, SUCCESS_TE
 from diffhead.train import (
@@ -27,6 +28,7 @@ from diffhead.train import (
     build_policy,
     transition_specs,
 )
+from diffhead.train.collect import observed_expert_chunk
 from diffhead.train.presets import NOT_SHIPPED, PRESETS, preset
 from diffhead.train.runlog import RunFolder, RunFolderLocked
 from diffhead.train.sequence import SequenceConfig
@@ -146,6 +148,39 @@ def test_collector_labels_every_frame_with_the_expert_chunk():
     assert len(buf) == 3 * b
 
 
+def test_the_observed_teacher_labels_states_near_the_goal_as_pnp_hybrid_acts():
+    """Within the radius (true TE) a label is the expert law rolled from the PnP estimate of the
+    observed views, whose first twist is `pnp-hybrid`'s; outside it, the true expert chunk."""
+    horizon, b, radius = 4, 48, 0.03
+    env = ServoEnv(b, "A", observation="detector")
+    collector = Collector(env, None, horizon=horizon, seed=2, observed_teacher_radius=radius)
+    hybrid, near_seen = PnPPBVS(law="hybrid"), 0
+    for _ in range(40):  # the expert drives; expert_chunk() reads the envs without moving them
+        obs, near, true = collector.obs, env.info()["te"] < radius, env.expert_chunk(horizon)
+        label = collector.collect(1)["expert"]
+        np.testing.assert_array_equal(label[~near], true[~near])
+        if near.any():
+            np.testing.assert_allclose(label[near, 0], hybrid.act(obs)[near], atol=1e-12)
+            assert not np.allclose(label[near], true[near])  # a noisy view moves the labels
+        near_seen += near.sum()
+    assert near_seen > 100
+    with pytest.raises(ValueError, match="observed_teacher_radius must be metres >= 0"):
+        Collector(ServoEnv(2, "A"), None, observed_teacher_radius=-1.0)
+
+
+def test_the_observed_chunk_of_exact_corners_is_the_true_expert_chunk():
+    """On exact corners PnP recovers the true points, so the rolled estimate (camera moved by
+    exp(xi dt)^-1 in its own frame) reproduces the env's roll of the true state."""
+    env = ServoEnv(16, ("A", "B", "C"))
+    obs = env.reset(seed=4)
+    rows = np.arange(16)
+    chunk, solved = observed_expert_chunk(
+        obs, rows, env.expert_policy, env.board.corners, 5, env.dt
+    )
+    assert solved.all()
+    np.testing.assert_allclose(chunk, env.expert_chunk(5), atol=1e-7)
+
+
 def test_collector_draws_expert_driven_episodes_at_the_given_fraction():
     policy = build_policy(TrainConfig(width=32, depth=1, horizon=2, frames=10, warmup_frames=0))
     collector = Collector(ServoEnv(2000, "A"), policy, horizon=2, expert_fraction=0.3, seed=0)
@@ -255,6 +290,8 @@ def test_a_collector_given_diverged_weights_says_so():
         ({"with_pose_error": True}, "with_pose_error applies to with_pose runs only"),
         ({"rotation_error": "cos"}, "unknown rotation_error 'cos'; valid: angle, sin"),
         ({"hard_turns": 1.0}, r"hard_turns must be a probability in \[0, 1\)"),
+        ({"observed_teacher_radius": -0.01}, "observed_teacher_radius must be metres >= 0"),
+        ({"observed_teacher_radius": math.nan}, "observed_teacher_radius must be"),
     ],
 )
 def test_train_config_errors_name_the_valid_choices(changes, match):

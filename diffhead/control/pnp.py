@@ -68,8 +68,12 @@ def board_points(
     """Estimated camera-frame board corners P_hat (B, N, 3) (metres; zeros where unsolved) and
     solved (B,) bool, from `board_poses` on the same arguments."""
     T_cb, solved = board_poses(x, valid, corners)
-    P_hat = corners @ np.swapaxes(T_cb[:, :3, :3], 1, 2) + T_cb[:, None, :3, 3]
-    return np.where(solved[:, None, None], P_hat, 0.0), solved
+    return np.where(solved[:, None, None], camera_points(T_cb, corners), 0.0), solved
+
+
+def camera_points(T_cb: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """The board's corners (N, 3) in the camera frames of poses T_cb (B, 4, 4) -> (B, N, 3)."""
+    return corners @ np.swapaxes(T_cb[:, :3, :3], 1, 2) + T_cb[:, None, :3, 3]
 
 
 def relative_pose(

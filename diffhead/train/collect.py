@@ -10,10 +10,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from diffhead.control.pnp import board_poses, camera_points
+from diffhead.geometry import se3_exp, se3_inv
 from diffhead.obs import ServoObs
 from diffhead.sim.rollout import SUCCESS_RE, SUCCESS_TE, Episodes
 
-__all__ = ["SUCCESS_RE", "SUCCESS_TE", "Collector", "transition_specs"]
+__all__ = ["SUCCESS_RE", "SUCCESS_TE", "Collector", "observed_expert_chunk", "transition_specs"]
 
 
 def transition_specs(n_obs: int, n_points: int, horizon: int) -> dict:
@@ -51,14 +53,36 @@ class Collector:
         expert_fraction: probability that a new episode is driven by the expert rather than the
             student (keeps expert-quality states near the goal in the buffer early on).
         seed: seeds the env and the expert/student draw of every episode.
+        observed_teacher_radius: metres; states whose camera is truly closer than this to its
+            goal are labelled by the env's expert law on the PnP estimate of the observed
+            corners of both views (`observed_expert_chunk`, what `pnp-hybrid` does) instead
+            of the true points. 0 (default): every label from the true state.
+
+    Why the observed teacher: near the goal the true error is smaller than what a noisy view
+    can resolve, so true-state labels there are, to the student, noise around an attenuated
+    mean, and it learns to stop short of the goal it sees. The same law on what it sees is a
+    function of its input, which drives the observed error to zero as the classical
+    controller does. Far from the goal the true-state expert keeps its advantage.
 
     Episodes restart on feature loss, timeout, or success (TE < 1 mm and RE < 0.1 deg).
     """
 
     def __init__(
-        self, env, policy=None, *, horizon: int = 1, expert_fraction: float = 0.1, seed: int = 0
+        self,
+        env,
+        policy=None,
+        *,
+        horizon: int = 1,
+        expert_fraction: float = 0.1,
+        seed: int = 0,
+        observed_teacher_radius: float = 0.0,
     ) -> None:
+        if not (np.isfinite(observed_teacher_radius) and observed_teacher_radius >= 0):
+            raise ValueError(
+                f"observed_teacher_radius must be metres >= 0, got {observed_teacher_radius!r}"
+            )
         self.env, self.policy, self.horizon = env, policy, int(horizon)
+        self.observed_teacher_radius = float(observed_teacher_radius)
         self.obs = env.reset(seed=seed)
         if policy is not None:
             policy.reset()
@@ -91,6 +115,8 @@ class Collector:
         frames = []
         for _ in range(steps):
             label = self.env.expert_chunk(self.horizon)
+            if self.observed_teacher_radius > 0:
+                self._relabel_near_goal(label)
             seen = self.obs if self.policy is None else self.policy.observe(self.obs)
             frames.append(_frame(seen, label))
             twist = label[:, 0].copy()
@@ -101,3 +127,44 @@ class Collector:
             if self.policy is not None and restart.any():
                 self.policy.reset(mask=restart)
         return {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+
+    def _relabel_near_goal(self, label: np.ndarray) -> None:
+        """label (B, H, 6) in place: rows within `observed_teacher_radius` of their goal (true
+        TE) whose two views PnP solves get `observed_expert_chunk`."""
+        env = self.env
+        rows = np.flatnonzero(env.info()["te"] < self.observed_teacher_radius)
+        if rows.size:
+            chunk, solved = observed_expert_chunk(
+                self.obs, rows, env.expert_policy, env.board.corners, self.horizon, env.dt
+            )
+            label[rows[solved]] = chunk[solved]
+
+
+def observed_expert_chunk(
+    obs: ServoObs, rows: np.ndarray, law, corners: np.ndarray, h: int, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The expert law rolled h steps from the board's PnP estimate in the observed views.
+
+    obs: the env's observation (normalized corners; the last frame of `current` is used);
+    rows: (R,) env indices; law: an object with `twist(P, P_star)` on (R, N, 3) camera-frame
+    points (the env's `expert_policy`); corners: (N, 3) the board's corners (metres); dt: s.
+    The current view's pose T_cb is estimated from its detected corners and the goal's from
+    all of its corners (`control.pnp.board_poses`); step k applies the law to the estimated
+    points and moves the estimate as the camera would move, T_cb <- exp(xi_k dt)^-1 T_cb,
+    so chunk[:, 0] is `PnPPBVS(law)`'s twist. Returns chunk (R, h, 6) (zeros where unsolved)
+    and solved (R,) bool.
+    """
+    x = obs.current[rows, -1]
+    T_cb, ok = board_poses(x, obs.valid[rows], corners)
+    T_db, ok_star = board_poses(obs.desired[rows], np.ones(x.shape[:2], dtype=bool), corners)
+    solved = ok & ok_star
+    chunk = np.zeros((len(rows), int(h), 6))
+    T_cb, T_db = T_cb[solved], T_db[solved]
+    P_star = camera_points(T_db, corners)
+    for k in range(int(h)):
+        if not solved.any():
+            break
+        xi = law.twist(camera_points(T_cb, corners), P_star)
+        chunk[solved, k] = xi
+        T_cb = se3_inv(se3_exp(xi * dt)) @ T_cb
+    return chunk, solved

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from diffhead.adapters import DECODERS, ENCODERS
@@ -40,6 +41,9 @@ class TrainConfig(RunConfig):
     `hard_turns`: the probability that a training episode's goal is redrawn until it is turned
     more than 150 deg from the start (`ServoEnv(hard_turns=)`); validation keeps the sets'
     own distribution.
+    `observed_teacher_radius` (metres, 0: off): training states truly closer than this to their
+    goal are labelled by the expert law on the PnP estimate of the observed corners, the
+    labels `pnp-hybrid` would give, instead of the true state (`Collector`).
     """
 
     backbone: str = "corners"
@@ -81,6 +85,7 @@ class TrainConfig(RunConfig):
     checkpoint_every: int = 50_000
     seed: int = 0
     hard_turns: float = 0.0
+    observed_teacher_radius: float = 0.0
 
     POSITIVE_INTS = RunConfig.POSITIVE_INTS + (
         "n_obs",
@@ -129,6 +134,9 @@ class TrainConfig(RunConfig):
             )
         if not 0.0 <= self.hard_turns < 1.0:
             raise ValueError(f"hard_turns must be a probability in [0, 1), got {self.hard_turns}")
+        radius = self.observed_teacher_radius
+        if not (math.isfinite(radius) and radius >= 0):
+            raise ValueError(f"observed_teacher_radius must be metres >= 0, got {radius}")
         for flag in ("estimate_pose", "with_pose_error"):
             if getattr(self, flag) and not self.with_pose:
                 raise ValueError(f"{flag} applies to with_pose runs only")

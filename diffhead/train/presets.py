@@ -172,8 +172,27 @@ guesses about states a noisy view cannot pin down, take most of the loss. Each r
 `diffusionvs-shortcut-pnp-abc` only if it beats it on both B and C on 300 validation episodes
 per set (seed 1, `detector`); if both do, the one better on C."""
 
+for _suffix, _radius in (("observed", 0.03), ("observed-all", 10.0)):
+    PRESETS[f"diffusionvs-shortcut-pnp-abc-{_suffix}"] = PNP_SHORTCUT.replace(
+        frames=600_000,
+        lr=3e-4,
+        init="diffusionvs-shortcut-pnp-abc",
+        observed_teacher_radius=_radius,
+    )
+"""`diffusionvs-shortcut-pnp-abc` fine-tuned for 600k frames at a third of its learning rate with
+the observed teacher (`TrainConfig.observed_teacher_radius`): states truly within 3 cm of their
+goal (`-observed`), or every state (`-observed-all`, 10 m), are labelled by the expert law on
+the PnP estimate of the observed corners, as `pnp-hybrid` acts, instead of the true state. The
+B / C setting's misses rest where its own observed error is still a few millimetres, where
+`pnp-hybrid` drives it to zero. Each replaces `diffusionvs-shortcut-pnp-abc` in the B / C
+setting (`@samples=8@visibility`) only if it beats it there on both B and C on 300 episodes per
+set of validation seed 7 (`detector`), a seed no earlier choice read; if both do, the one better
+on C."""
+
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
+    "diffusionvs-shortcut-pnp-abc-observed": "training; its rule (benchmarks/README.md) not run",
+    "diffusionvs-shortcut-pnp-abc-observed-all": "training; its rule not run",
     "diffusionvs-shortcut-pnp-abc-raw": "the ablation without pose-error features: below "
     "diffusionvs-shortcut-pnp-abc on Sets B and C (validation seed 1)",
     "diffusionvs-shortcut-pnp-abc-ft": "missed its rule: below diffusionvs-shortcut-pnp-abc on "

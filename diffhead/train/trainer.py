@@ -93,6 +93,7 @@ class Run(RunBase):
             horizon=cfg.horizon,
             expert_fraction=cfg.expert_fraction,
             seed=cfg.seed + self.frames,
+            observed_teacher_radius=cfg.observed_teacher_radius,
         )
 
     def _online(self) -> None:
