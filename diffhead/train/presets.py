@@ -191,8 +191,12 @@ on C."""
 
 NOT_SHIPPED: dict[str, str] = {
     "regression-abc": "missed the -abc shipping rule on Set B",
-    "diffusionvs-shortcut-pnp-abc-observed": "training; its rule (benchmarks/README.md) not run",
-    "diffusionvs-shortcut-pnp-abc-observed-all": "training; its rule not run",
+    "diffusionvs-shortcut-pnp-abc-observed": "missed its rule: below "
+    "diffusionvs-shortcut-pnp-abc on Sets B and C with 8 draws behind the filter (295 / 288 "
+    "against 296 / 290 of 300 episodes each, validation seed 7)",
+    "diffusionvs-shortcut-pnp-abc-observed-all": "missed its rule: above "
+    "diffusionvs-shortcut-pnp-abc on Set C and below it on B with 8 draws behind the filter "
+    "(295 / 291 against 296 / 290 of 300 episodes each, validation seed 7)",
     "diffusionvs-shortcut-pnp-abc-raw": "the ablation without pose-error features: below "
     "diffusionvs-shortcut-pnp-abc on Sets B and C (validation seed 1)",
     "diffusionvs-shortcut-pnp-abc-ft": "missed its rule: below diffusionvs-shortcut-pnp-abc on "
