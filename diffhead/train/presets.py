@@ -189,7 +189,24 @@ setting (`@samples=8@visibility`) only if it beats it there on both B and C on 3
 set of validation seed 7 (`detector`), a seed no earlier choice read; if both do, the one better
 on C."""
 
+PRESETS["diffusionvs-shortcut-pnp-abc-observed-all-long"] = PRESETS[
+    "diffusionvs-shortcut-pnp-abc-observed-all"
+].replace(frames=1_500_000)
+PRESETS["diffusionvs-shortcut-pnp-observed-abc"] = PNP_SHORTCUT.replace(
+    observed_teacher_radius=10.0
+)
+"""The observed teacher on every state, trained longer: `-observed-all-long` fine-tunes the
+shipped policy for 1.5M frames instead of 600k, `diffusionvs-shortcut-pnp-observed-abc` is
+`diffusionvs-shortcut-pnp-abc`'s own 1.5M-frame recipe from scratch with those labels. On
+validation seed 7 `-observed-all` still rested 0.02-0.06 px short of the goal view in its misses,
+where `pnp-hybrid` rests at 0.000 px: an imitation of the law not yet precise near the goal. Each
+replaces `diffusionvs-shortcut-pnp-abc` in the B / C setting (`@samples=8@visibility`) only if it
+beats it there on both B and C on 300 episodes per set of validation seed 8 (`detector`), a seed
+no earlier choice read; if both do, the one better on C."""
+
 NOT_SHIPPED: dict[str, str] = {
+    "diffusionvs-shortcut-pnp-abc-observed-all-long": "training; its rule not run",
+    "diffusionvs-shortcut-pnp-observed-abc": "training; its rule not run",
     "regression-abc": "missed the -abc shipping rule on Set B",
     "diffusionvs-shortcut-pnp-abc-observed": "missed its rule: below "
     "diffusionvs-shortcut-pnp-abc on Sets B and C with 8 draws behind the filter (295 / 288 "
