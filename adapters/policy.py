@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from diffhead._checks import MAX_HORIZON, check_keys, check_size
+from diffhead.control import IMAGE_ONLY, make_controller
 from diffhead.obs import ServoObs
 from diffhead.registry import DECODERS, ENCODERS, Decoder, Encoder
 from diffhead.serialization import (
@@ -30,7 +31,7 @@ from .compiled import BACKENDS, CompiledPlan, compile_plan, graph_inputs
 
 CHECKPOINT_FORMAT = "diffhead.policy/1"
 _REQUIRED = ("format", "encoder", "decoder", "n_act")  # the keys of a policy config
-_OPTIONAL = ("board", "seed", "meta")
+_OPTIONAL = ("board", "seed", "meta", "residual")
 
 
 def obs_to_tensors(obs: ServoObs, dtype: torch.dtype = torch.float32) -> dict[str, torch.Tensor]:
@@ -132,6 +133,12 @@ class ServoPolicy(nn.Module):
         board: the TagBoard config (dict) the policy was trained on, read by `evaluate`.
         seed: seeds the sampling noise of `act` (reproducible rollouts).
         meta: free JSON-ready facts saved with the checkpoint (training config, figures).
+        residual: None, or an image-only controller (`control.IMAGE_ONLY`, e.g. "pnp-hybrid")
+            whose twist act() adds to the decoder's: the network then plans a correction of
+            that law (residual policy learning), which a trainer labels as the expert's chunk
+            minus the law's (`diffhead.train.Collector`). The law runs on every control step
+            on the board `board` names; the checkpoint records it, so a loaded policy is never
+            the correction alone.
     """
 
     def __init__(
@@ -143,6 +150,7 @@ class ServoPolicy(nn.Module):
         board: dict | None = None,
         seed: int = 0,
         meta: dict | None = None,
+        residual: str | None = None,
     ) -> None:
         super().__init__()
         for part, value, protocol in (("encoder", encoder, Encoder), ("decoder", decoder, Decoder)):
@@ -168,6 +176,8 @@ class ServoPolicy(nn.Module):
         self._queue = ActionQueue(n_act)
         self._state = None  # the encoder's recurrent state, None = new targets
         self.compiled: CompiledPlan | None = None  # set by `compile`
+        self.residual = residual
+        self.residual_base = None if residual is None else _residual_base(residual, board)
 
     def __repr__(self) -> str:
         head = getattr(self.decoder, "head", None)
@@ -178,7 +188,9 @@ class ServoPolicy(nn.Module):
         name = getattr(self, "name", None)
         return (
             f"ServoPolicy({name + ': ' if name else ''}{type(self.encoder).__name__}, {what}, "
-            f"horizon={self.horizon}, n_act={self.n_act})"
+            f"horizon={self.horizon}, n_act={self.n_act}"
+            + (f", residual on {self.residual}" if self.residual else "")
+            + ")"
         )
 
     @property
@@ -228,7 +240,12 @@ class ServoPolicy(nn.Module):
         if self._queue.start(obs.batch_size):
             self._state = None
         if self.compiled is not None and self.compiled.inputs:
-            return self._act_compiled(obs)
+            twist = self._act_compiled(obs)
+        else:
+            twist = self._act_eager(obs)
+        return twist if self.residual_base is None else twist + self.residual_base.act(obs)
+
+    def _act_eager(self, obs: ServoObs) -> np.ndarray:
         x = obs_to_tensors(obs, self._dtype())
         ok = self.encoder.can_act(x["valid"]).numpy()
         need = self._queue.due(ok)
@@ -354,6 +371,11 @@ class ServoPolicy(nn.Module):
         `deploy` extra (ImportError naming `pip install 'diffhead[deploy]'` otherwise)."""
         from .deploy import export_onnx
 
+        if self.residual is not None:
+            raise ValueError(
+                f"export_onnx writes the network alone, and this policy adds the "
+                f"{self.residual!r} law to it in act(); a residual policy cannot be exported"
+            )
         return export_onnx(self, path)
 
     # ---- training ---------------------------------------------------------------------------
@@ -369,7 +391,7 @@ class ServoPolicy(nn.Module):
 
     # ---- checkpoints ------------------------------------------------------------------------
     def config(self) -> dict:
-        return {
+        cfg = {
             "format": CHECKPOINT_FORMAT,
             "encoder": self.encoder.config(),
             "decoder": self.decoder.config(),
@@ -378,6 +400,7 @@ class ServoPolicy(nn.Module):
             "seed": self.seed,
             "meta": self.meta,
         }
+        return cfg if self.residual is None else {**cfg, "residual": self.residual}
 
     def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
         """Write <stem>.safetensors (weights) and <stem>.json (config); see `load`."""
@@ -404,6 +427,7 @@ class ServoPolicy(nn.Module):
             board=cfg.get("board"),
             seed=seed,
             meta=cfg.get("meta"),
+            residual=cfg.get("residual"),
         )
 
     @classmethod
@@ -444,6 +468,16 @@ class ServoPolicy(nn.Module):
             load_state_dict_strict(policy, tensors)
         policy.name = Path(str(name_or_path)).name  # for repr and reports; not saved
         return policy.eval()
+
+
+def _residual_base(name: object, board: dict | None):
+    """The image-only controller a residual policy adds (`control.make_controller`)."""
+    if name not in IMAGE_ONLY:
+        raise ValueError(
+            f"residual must be None or one of {', '.join(IMAGE_ONLY)} (a law that reads only "
+            f"the corners), got {name!r}"
+        )
+    return make_controller(name, board)
 
 
 def _shipped_name(name_or_path: str | os.PathLike) -> str | None:

@@ -49,6 +49,7 @@ _ONLINE_ONLY = (
     "rotation_error",
     "hard_turns",
     "observed_teacher_radius",
+    "residual",
     "static",
     "no_error_features",
     "prediction",
@@ -120,6 +121,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         rotation_error=args.rotation_error,
         hard_turns=args.hard_turns,
         observed_teacher_radius=args.observed_teacher_radius,
+        residual=args.residual,
         static=args.static,
     )
     if args.no_error_features:
@@ -342,7 +344,7 @@ def _run_flags(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from diffhead.adapters import DECODERS, ENCODERS
     from diffhead.backbones.corners import ROTATION_ERRORS
-    from diffhead.control import CONTROLLERS
+    from diffhead.control import CONTROLLERS, IMAGE_ONLY
     from diffhead.heads import DIFFUSION_OBJECTIVES, FLOW_PREDICTIONS
     from diffhead.sim import BOARD_PRESETS
     from diffhead.sim.detect import DEFAULT_REFINE, REFINE_METHODS
@@ -421,6 +423,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="M",
         help="label states truly within M metres of the goal by the expert law on the PnP "
         "estimate of the observed corners, as pnp-hybrid acts (default 0: off)",
+    )
+    t.add_argument(
+        "--residual",
+        choices=IMAGE_ONLY,
+        default=None,
+        help="the policy adds this image-only law's twist to its network's, which learns the "
+        "correction (default: none)",
     )
     t.add_argument(
         "--static", action="store_true", default=None, help="static dataset baseline (Table V)"

@@ -55,6 +55,7 @@ TRAIN_FLAGS = [
     ),
     (["--hard-turns", "0.25"], {"hard_turns": 0.25}),
     (["--observed-teacher-radius", "0.03"], {"observed_teacher_radius": 0.03}),
+    (["--residual", "pnp-hybrid"], {"residual": "pnp-hybrid"}),
     (["--static", "--epochs", "3"], {"static": True, "epochs": 3}),
     (["--no-error-features"], {"with_error": False}),
     (["--prediction", "velocity"], {"prediction": "velocity"}),

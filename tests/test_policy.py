@@ -296,3 +296,35 @@ def test_load_can_execute_another_number_of_twists_per_plan():
     ):
         with pytest.raises(ValueError, match=match):
             ServoPolicy.load("diffusionvs-shortcut-pnp-abc", n_act=bad)
+
+
+def test_a_residual_policy_adds_its_law_to_the_plan_on_every_path_and_keeps_it_saved(
+    tmp_path, tiny_policy
+):
+    """act() = the network's twist + the law's (eager and compiled alike), the checkpoint
+    records the law so a loaded policy is never the correction alone, and what cannot carry
+    the law (an unknown name, an ONNX export) is refused."""
+    from diffhead.control import PnPPBVS
+
+    inner = tiny_policy(objective="shortcut", horizon=4, n_act=1)
+    residual = ServoPolicy.from_config({**inner.config(), "residual": "pnp-hybrid"})
+    residual.load_state_dict(inner.state_dict())
+    assert "residual on pnp-hybrid" in repr(residual.eval())
+    obs = ServoEnv(3, "B", observation="detector", seed=2).reset()
+    law = PnPPBVS(law="hybrid").act(obs)
+    assert np.abs(law).max() > 1e-3
+    inner.reset(), residual.reset()
+    np.testing.assert_allclose(residual.act(obs), inner.act(obs) + law, atol=1e-12)
+    residual.save(tmp_path / "r")
+    loaded = ServoPolicy.load(tmp_path / "r")
+    assert loaded.residual == "pnp-hybrid" and loaded.config() == residual.config()
+    assert "residual" not in inner.config()  # a plain policy's file is as before
+    residual.reset(), loaded.reset()
+    np.testing.assert_array_equal(loaded.act(obs), residual.act(obs))
+    compiled = ServoPolicy.load(tmp_path / "r").compile(batch_size=3)
+    residual.reset(), compiled.reset()
+    np.testing.assert_allclose(compiled.act(obs), residual.act(obs), atol=1e-5)
+    with pytest.raises(ValueError, match="residual must be None or one of pnp-pbvs, pnp-hybrid"):
+        ServoPolicy.from_config({**inner.config(), "residual": "ibvs-mean"})
+    with pytest.raises(ValueError, match="a residual policy cannot be exported"):
+        residual.export_onnx(tmp_path / "r.onnx")

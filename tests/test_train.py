@@ -168,6 +168,29 @@ def test_the_observed_teacher_labels_states_near_the_goal_as_pnp_hybrid_acts():
         Collector(ServoEnv(2, "A"), None, observed_teacher_radius=-1.0)
 
 
+def test_a_residual_student_learns_the_expert_chunk_minus_its_law_and_the_expert_drives_itself():
+    """A residual policy's labels are the expert's chunk minus its law's chunk rolled from the
+    same observed views; an expert-driven env moves by the expert's own twist, as a twin world
+    stepped by that twist shows."""
+    horizon, b = 3, 6
+    cfg = TrainConfig(width=32, depth=1, horizon=horizon, frames=10, warmup_frames=0)
+    policy = build_policy(cfg.replace(residual="pnp-hybrid"))
+    env, twin = ServoEnv(b, "B", observation="detector"), ServoEnv(b, "B", observation="detector")
+    collector = Collector(env, policy, horizon=horizon, expert_fraction=1.0, seed=3)
+    twin.reset(seed=3)
+    base = policy.residual_base
+    for _ in range(3):
+        obs, true = collector.obs, env.expert_chunk(horizon)
+        law, solved = observed_expert_chunk(
+            obs, np.arange(b), base.expert, base.corners, horizon, env.dt
+        )
+        assert solved.all()
+        np.testing.assert_allclose(law[:, 0], PnPPBVS(law="hybrid").act(obs), atol=1e-12)
+        np.testing.assert_allclose(collector.collect(1)["expert"], true - law, atol=1e-12)
+        twin.step(true[:, 0])
+        np.testing.assert_allclose(env.T_wc, twin.T_wc, atol=1e-12)
+
+
 def test_the_observed_chunk_of_exact_corners_is_the_true_expert_chunk():
     """On exact corners PnP recovers the true points, so the rolled estimate (camera moved by
     exp(xi dt)^-1 in its own frame) reproduces the env's roll of the true state."""
@@ -292,6 +315,8 @@ def test_a_collector_given_diverged_weights_says_so():
         ({"hard_turns": 1.0}, r"hard_turns must be a probability in \[0, 1\)"),
         ({"observed_teacher_radius": -0.01}, "observed_teacher_radius must be metres >= 0"),
         ({"observed_teacher_radius": math.nan}, "observed_teacher_radius must be"),
+        ({"residual": "ibvs-mean"}, "unknown residual 'ibvs-mean'; valid: None, pnp-pbvs"),
+        ({"residual": "pnp-hybrid", "static": True}, "residual applies to online runs only"),
     ],
 )
 def test_train_config_errors_name_the_valid_choices(changes, match):

@@ -157,6 +157,16 @@ class PnPPBVS(_Stateless):
     def board(self) -> dict:
         return self._board.to_dict()
 
+    @property
+    def corners(self) -> np.ndarray:
+        """(N, 3) the board's corners in its own frame (metres), the points PnP solves for."""
+        return self._board.corners
+
+    @property
+    def expert(self) -> Expert:
+        """The law it applies to the estimated points."""
+        return self._expert
+
     def act(self, obs: ServoObs) -> np.ndarray:
         corners = self._board.corners
         if obs.n_points != len(corners):

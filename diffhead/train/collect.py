@@ -64,6 +64,12 @@ class Collector:
     function of its input, which drives the observed error to zero as the classical
     controller does. Far from the goal the true-state expert keeps its advantage.
 
+    A residual policy (`ServoPolicy(residual=...)`, whose act() adds an image-only law to its
+    network's plan) stores as its label the expert's chunk minus that law's chunk rolled from
+    the same observed views (`observed_expert_chunk`), so the network learns the correction
+    act() adds; inside `observed_teacher_radius` that correction is zero. Expert-driven
+    episodes still follow the expert's own twist.
+
     Episodes restart on feature loss, timeout, or success (TE < 1 mm and RE < 0.1 deg).
     """
 
@@ -83,6 +89,7 @@ class Collector:
             )
         self.env, self.policy, self.horizon = env, policy, int(horizon)
         self.observed_teacher_radius = float(observed_teacher_radius)
+        self.residual_base = getattr(policy, "residual_base", None)
         self.obs = env.reset(seed=seed)
         if policy is not None:
             policy.reset()
@@ -118,7 +125,7 @@ class Collector:
             if self.observed_teacher_radius > 0:
                 self._relabel_near_goal(label)
             seen = self.obs if self.policy is None else self.policy.observe(self.obs)
-            frames.append(_frame(seen, label))
+            frames.append(_frame(seen, label - self._base_chunk()))
             twist = label[:, 0].copy()
             if self.policy is not None and not self.by_expert.all():
                 student = self.policy.act(seen, observed=True)
@@ -127,6 +134,17 @@ class Collector:
             if self.policy is not None and restart.any():
                 self.policy.reset(mask=restart)
         return {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+
+    def _base_chunk(self) -> np.ndarray | float:
+        """(B, H, 6) the residual law's chunk from the current observations (0 without one)."""
+        base = self.residual_base
+        if base is None:
+            return 0.0
+        rows = np.arange(self.env.num_envs)
+        chunk, _ = observed_expert_chunk(
+            self.obs, rows, base.expert, base.corners, self.horizon, self.env.dt
+        )
+        return chunk
 
     def _relabel_near_goal(self, label: np.ndarray) -> None:
         """label (B, H, 6) in place: rows within `observed_teacher_radius` of their goal (true

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 from diffhead.adapters import DECODERS, ENCODERS
 from diffhead.backbones.corners import ROTATION_ERRORS
+from diffhead.control import IMAGE_ONLY
 from diffhead.heads import DIFFUSION_OBJECTIVES, HeadConfig, check_prediction
 from diffhead.sim.observation import check_observation, legacy_observation
 from diffhead.sim.sampling import SAMPLING_SETS
@@ -44,6 +45,9 @@ class TrainConfig(RunConfig):
     `observed_teacher_radius` (metres, 0: off): training states truly closer than this to their
     goal are labelled by the expert law on the PnP estimate of the observed corners, the
     labels `pnp-hybrid` would give, instead of the true state (`Collector`).
+    `residual`: None, or an image-only controller ("pnp-hybrid", "pnp-pbvs") whose twist the
+    policy adds to its network's (`ServoPolicy(residual=...)`); the network is then trained on
+    the expert's chunk minus that law's. Online runs only.
     """
 
     backbone: str = "corners"
@@ -86,6 +90,7 @@ class TrainConfig(RunConfig):
     seed: int = 0
     hard_turns: float = 0.0
     observed_teacher_radius: float = 0.0
+    residual: str | None = None
 
     POSITIVE_INTS = RunConfig.POSITIVE_INTS + (
         "n_obs",
@@ -137,6 +142,13 @@ class TrainConfig(RunConfig):
         radius = self.observed_teacher_radius
         if not (math.isfinite(radius) and radius >= 0):
             raise ValueError(f"observed_teacher_radius must be metres >= 0, got {radius}")
+        if self.residual is not None:
+            if self.residual not in IMAGE_ONLY:
+                raise ValueError(
+                    f"unknown residual {self.residual!r}; valid: None, {', '.join(IMAGE_ONLY)}"
+                )
+            if self.static:
+                raise ValueError("residual applies to online runs only (the student adds the law)")
         for flag in ("estimate_pose", "with_pose_error"):
             if getattr(self, flag) and not self.with_pose:
                 raise ValueError(f"{flag} applies to with_pose runs only")

@@ -204,9 +204,24 @@ replaces `diffusionvs-shortcut-pnp-abc` in the B / C setting (`@samples=8@visibi
 beats it there on both B and C on 300 episodes per set of validation seed 8 (`detector`), a seed
 no earlier choice read; if both do, the one better on C."""
 
+PRESETS["diffusionvs-shortcut-pnp-residual-abc"] = PRESETS[
+    "diffusionvs-shortcut-pnp-abc-observed"
+].replace(residual="pnp-hybrid")
+"""A residual policy on `pnp-hybrid` (`TrainConfig.residual`): act() adds the law on the PnP
+estimate of the observed views to the network's twist, and the network, fine-tuned from
+`diffusionvs-shortcut-pnp-abc` for 600k frames at a third of its learning rate, learns the
+expert's chunk minus the law's, zero within 3 cm of the goal (the observed teacher). Near the
+goal it acts as the law, which holds still where the observed error is zero; the imitated law of
+`-observed-all` still wandered there. It replaces `diffusionvs-shortcut-pnp-abc` in the B / C
+setting (`@samples=8@visibility`) only if, in that setting, its SR is at least `pnp-hybrid`'s on
+both B and C on 300 episodes per set of validation seed 9 (`detector`), a seed no earlier choice
+read."""
+
 NOT_SHIPPED: dict[str, str] = {
     "diffusionvs-shortcut-pnp-abc-observed-all-long": "training; its rule not run",
-    "diffusionvs-shortcut-pnp-observed-abc": "training; its rule not run",
+    "diffusionvs-shortcut-pnp-observed-abc": "stopped at 146k of its 1.5M frames to free a core "
+    "for diffusionvs-shortcut-pnp-residual-abc; not evaluated",
+    "diffusionvs-shortcut-pnp-residual-abc": "training; its rule not run",
     "regression-abc": "missed the -abc shipping rule on Set B",
     "diffusionvs-shortcut-pnp-abc-observed": "missed its rule: below "
     "diffusionvs-shortcut-pnp-abc on Sets B and C with 8 draws behind the filter (295 / 288 "

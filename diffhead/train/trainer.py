@@ -48,6 +48,7 @@ def build_policy(cfg: TrainConfig, n_points: int = 4) -> ServoPolicy:
         n_act=cfg.n_act,
         seed=cfg.seed,
         meta={"train": cfg.to_dict(), "observation": describe_observation(cfg.observation)},
+        residual=cfg.residual,
     )
     if cfg.init is not None:
         start = ServoPolicy.load(cfg.init)
