@@ -112,7 +112,9 @@ class OnnxPolicy:
         threads: onnxruntime intra-op threads (1: one core, the latency setting).
 
     Its `board` is the exported policy's board config, which a `VisibilityFilter` in front
-    of it reads, as it reads a `ServoPolicy`'s.
+    of it reads, as it reads a `ServoPolicy`'s. A residual policy's law (`ServoPolicy(
+    residual=...)`, recorded in the file) runs here in numpy, added to the graph's twist as
+    `ServoPolicy.act` adds it.
     """
 
     def __init__(
@@ -139,9 +141,13 @@ class OnnxPolicy:
         self.dtype = getattr(torch, meta["diffhead.dtype"])
         from diffhead.backbones.corners import CornerEncoder
 
+        from .policy import residual_base
+
         config = json.loads(meta["diffhead.policy"])
         self.board = config["board"]  # the exported policy's board config (None: one 0.2 m tag)
         self._observe = CornerEncoder.from_config(config["encoder"]).estimate_pose  # PnP pose
+        residual = config.get("residual")
+        self.residual_base = None if residual is None else residual_base(residual, self.board)
         self.generator = torch.Generator().manual_seed(self.seed)
         from .policy import ActionQueue
 
@@ -201,4 +207,5 @@ class OnnxPolicy:
                 feed["noise"] = noise.numpy()
             chunk = self.session.run(None, feed)[0]
             self._queue.fill(need, chunk.astype(np.float64))
-        return self._queue.pop(ok)
+        twist = self._queue.pop(ok)
+        return twist if self.residual_base is None else twist + self.residual_base.act(obs)

@@ -177,7 +177,7 @@ class ServoPolicy(nn.Module):
         self._state = None  # the encoder's recurrent state, None = new targets
         self.compiled: CompiledPlan | None = None  # set by `compile`
         self.residual = residual
-        self.residual_base = None if residual is None else _residual_base(residual, board)
+        self.residual_base = None if residual is None else residual_base(residual, board)
 
     def __repr__(self) -> str:
         head = getattr(self.decoder, "head", None)
@@ -368,14 +368,10 @@ class ServoPolicy(nn.Module):
     def export_onnx(self, path: str | os.PathLike) -> Path:
         """Write this policy (corner encoder + unrolled sampler + codec, the noise an input)
         as one ONNX graph for `OnnxPolicy`; see `diffhead.adapters.deploy`. Needs the
-        `deploy` extra (ImportError naming `pip install 'diffhead[deploy]'` otherwise)."""
+        `deploy` extra (ImportError naming `pip install 'diffhead[deploy]'` otherwise). A residual
+        policy's law is not in the graph: the file records it and `OnnxPolicy` adds it."""
         from .deploy import export_onnx
 
-        if self.residual is not None:
-            raise ValueError(
-                f"export_onnx writes the network alone, and this policy adds the "
-                f"{self.residual!r} law to it in act(); a residual policy cannot be exported"
-            )
         return export_onnx(self, path)
 
     # ---- training ---------------------------------------------------------------------------
@@ -470,7 +466,7 @@ class ServoPolicy(nn.Module):
         return policy.eval()
 
 
-def _residual_base(name: object, board: dict | None):
+def residual_base(name: object, board: dict | None):
     """The image-only controller a residual policy adds (`control.make_controller`)."""
     if name not in IMAGE_ONLY:
         raise ValueError(

@@ -45,7 +45,9 @@ POLICIES = {  # name: the regression policy it is compared with
     "diffusionvs-shortcut": "regression",
     "diffusionvs-shortcut-pnp-abc": "regression",
     "diffusionvs-shortcut-pnp-abc@samples=8": "regression",  # 8 draws averaged per plan
-    "diffusionvs-shortcut-pnp-abc@samples=8@visibility": "regression",  # the B / C setting
+    "diffusionvs-shortcut-pnp-abc@samples=8@visibility": "regression",  # the 0.2 B / C setting
+    # the B / C setting: the residual policy (its law added to the network's twist in numpy)
+    "diffusionvs-shortcut-pnp-residual-abc@samples=8@visibility": "regression",
     "graphvs": "graphvs",
     "graphdiffvs": "graphvs",
 }

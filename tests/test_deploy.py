@@ -127,3 +127,17 @@ def test_onnx_policy_checks_its_observations(tmp_path, servo_obs, tiny_policy):
     obs = servo_obs(2, n_obs=2)
     with pytest.raises(ValueError, match="n_obs=1 frames of 4 points, got 2 of 4"):
         onnx_policy.act(obs)
+
+
+def test_a_residual_policy_exports_with_its_law_added_by_onnx_policy(
+    tmp_path, rollout, tiny_policy
+):
+    """The graph holds the network; the file records the law, which `OnnxPolicy` adds."""
+    inner = tiny_policy("shortcut", n_act=1, with_pose="pnp-error")
+    policy = ServoPolicy.from_config({**inner.config(), "residual": "pnp-hybrid"})
+    policy.load_state_dict(inner.state_dict())
+    onnx_policy = OnnxPolicy(policy.export_onnx(tmp_path / "r.onnx"), expect=policy)
+    assert onnx_policy.residual_base is not None
+    torch_twists = rollout(policy, 3)
+    np.testing.assert_allclose(rollout(onnx_policy, 3), torch_twists, atol=1e-5, rtol=0)
+    assert not np.allclose(torch_twists, rollout(inner, 3))

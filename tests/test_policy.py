@@ -298,12 +298,12 @@ def test_load_can_execute_another_number_of_twists_per_plan():
             ServoPolicy.load("diffusionvs-shortcut-pnp-abc", n_act=bad)
 
 
-def test_a_residual_policy_adds_its_law_to_the_plan_on_every_path_and_keeps_it_saved(
+def test_a_residual_policy_adds_its_law_on_every_path_and_keeps_it_in_its_files(
     tmp_path, tiny_policy
 ):
-    """act() = the network's twist + the law's (eager and compiled alike), the checkpoint
-    records the law so a loaded policy is never the correction alone, and what cannot carry
-    the law (an unknown name, an ONNX export) is refused."""
+    """act() = the network's twist + the law's (eager and compiled alike), and the checkpoint
+    records the law, so a loaded policy is never the correction alone (the ONNX file too:
+    tests/test_deploy.py); an unknown law is refused."""
     from diffhead.control import PnPPBVS
 
     inner = tiny_policy(objective="shortcut", horizon=4, n_act=1)
@@ -326,5 +326,3 @@ def test_a_residual_policy_adds_its_law_to_the_plan_on_every_path_and_keeps_it_s
     np.testing.assert_allclose(compiled.act(obs), residual.act(obs), atol=1e-5)
     with pytest.raises(ValueError, match="residual must be None or one of pnp-pbvs, pnp-hybrid"):
         ServoPolicy.from_config({**inner.config(), "residual": "ibvs-mean"})
-    with pytest.raises(ValueError, match="a residual policy cannot be exported"):
-        residual.export_onnx(tmp_path / "r.onnx")

@@ -221,7 +221,6 @@ NOT_SHIPPED: dict[str, str] = {
     "diffusionvs-shortcut-pnp-abc-observed-all-long": "training; its rule not run",
     "diffusionvs-shortcut-pnp-observed-abc": "stopped at 146k of its 1.5M frames to free a core "
     "for diffusionvs-shortcut-pnp-residual-abc; not evaluated",
-    "diffusionvs-shortcut-pnp-residual-abc": "training; its rule not run",
     "regression-abc": "missed the -abc shipping rule on Set B",
     "diffusionvs-shortcut-pnp-abc-observed": "missed its rule: below "
     "diffusionvs-shortcut-pnp-abc on Sets B and C with 8 draws behind the filter (295 / 288 "
