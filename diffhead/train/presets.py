@@ -218,7 +218,9 @@ both B and C on 300 episodes per set of validation seed 9 (`detector`), a seed n
 read."""
 
 NOT_SHIPPED: dict[str, str] = {
-    "diffusionvs-shortcut-pnp-abc-observed-all-long": "training; its rule not run",
+    "diffusionvs-shortcut-pnp-abc-observed-all-long": "missed its rule: below "
+    "diffusionvs-shortcut-pnp-abc on Set B and above it on C with 8 draws behind the filter "
+    "(295 / 286 against 297 / 284 of 300 episodes each, validation seed 8)",
     "diffusionvs-shortcut-pnp-observed-abc": "stopped at 146k of its 1.5M frames to free a core "
     "for diffusionvs-shortcut-pnp-residual-abc; not evaluated",
     "regression-abc": "missed the -abc shipping rule on Set B",
