@@ -11,7 +11,7 @@ twist is integrated into a simulated pose, so the script runs anywhere:
 `--visibility-filter` passes the twists through `control.VisibilityFilter`, which keeps every
 corner 10 px inside the image and the camera 0.2 m above the board, from the detected corners
 alone: the setting for goals turned far from the start. `--samples 8` plans with the mean of 8
-draws; with `--checkpoint diffusionvs-shortcut-pnp-abc` and the filter it is the README's
+draws; with `--checkpoint diffusionvs-shortcut-pnp-residual-abc` and the filter it is the README's
 setting for Sets B and C.
 """
 
