@@ -75,6 +75,7 @@ def make_policy(name: str):
                 board=policy.board,
                 seed=policy.seed,
                 meta=policy.meta,
+                residual=policy.residual,
             )
         else:
             raise ValueError(
