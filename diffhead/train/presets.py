@@ -217,7 +217,23 @@ setting (`@samples=8@visibility`) only if, in that setting, its SR is at least `
 both B and C on 300 episodes per set of validation seed 9 (`detector`), a seed no earlier choice
 read."""
 
+for _base in ("diffusionvs-shortcut-pnp-angle", "regression-pnp-angle"):
+    PRESETS[f"{_base}-residual-abc"] = PRESETS[f"{_base}-abc"].replace(
+        frames=600_000,
+        lr=3e-4,
+        init=f"runs/v04/{_base}-abc/policy",
+        observed_teacher_radius=0.03,
+        residual="pnp-hybrid",
+    )
+"""Table I under the residual design: the equal-budget pair `diffusionvs-shortcut-pnp-angle-abc` /
+`regression-pnp-angle-abc` (1.5M frames each, not shipped; made first by their presets into
+`runs/v04/`), each fine-tuned as `diffusionvs-shortcut-pnp-residual-abc` was (600k frames at a
+third of the learning rate, a residual on `pnp-hybrid`, zero within 3 cm of the goal). A
+comparison of the heads, not a shipping candidate."""
+
 NOT_SHIPPED: dict[str, str] = {
+    "diffusionvs-shortcut-pnp-angle-residual-abc": "the diffusion arm of the residual Table I pair",
+    "regression-pnp-angle-residual-abc": "the regression arm of the residual Table I pair",
     "diffusionvs-shortcut-pnp-abc-observed-all-long": "missed its rule: below "
     "diffusionvs-shortcut-pnp-abc on Set B and above it on C with 8 draws behind the filter "
     "(295 / 286 against 297 / 284 of 300 episodes each, validation seed 8)",
