@@ -56,7 +56,11 @@ def make_policy(name: str):
     (its twists through `control.VisibilityFilter` at its defaults), e.g.
     `diffusionvs-shortcut-pnp-abc@samples=8@visibility` or `pnp-pbvs@visibility`."""
     base, *options = name.split("@")
-    policy = make_controller(base) if base in CONTROLLERS else ServoPolicy.load(base)
+    if base in CONTROLLERS:
+        policy = make_controller(base)
+    else:  # an `@<n_act>` option is the checkpoint's own n_act, set as it loads
+        n_act = [int(option) for option in options if option.isdigit()]
+        policy = ServoPolicy.load(base, n_act=n_act[-1] if n_act else None)
     filtered = False
     for option in options:
         if option == "visibility":
@@ -68,15 +72,7 @@ def make_policy(name: str):
         elif option.startswith("samples="):
             policy.decoder.samples = int(option.removeprefix("samples="))
         elif option.isdigit():
-            policy = ServoPolicy(
-                policy.encoder,
-                policy.decoder,
-                n_act=int(option),
-                board=policy.board,
-                seed=policy.seed,
-                meta=policy.meta,
-                residual=policy.residual,
-            )
+            continue  # given to ServoPolicy.load above
         else:
             raise ValueError(
                 f"unknown row option {option!r} in {name!r}; valid: <n_act>, steps=<n>, "

@@ -122,10 +122,9 @@ class Collector:
         frames = []
         for _ in range(steps):
             label = self.env.expert_chunk(self.horizon)
-            if self.observed_teacher_radius > 0:
-                self._relabel_near_goal(label)
+            stored = self._observed_labels(label)
             seen = self.obs if self.policy is None else self.policy.observe(self.obs)
-            frames.append(_frame(seen, label - self._base_chunk()))
+            frames.append(_frame(seen, stored))
             twist = label[:, 0].copy()
             if self.policy is not None and not self.by_expert.all():
                 student = self.policy.act(seen, observed=True)
@@ -135,27 +134,28 @@ class Collector:
                 self.policy.reset(mask=restart)
         return {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
 
-    def _base_chunk(self) -> np.ndarray | float:
-        """(B, H, 6) the residual law's chunk from the current observations (0 without one)."""
-        base = self.residual_base
-        if base is None:
-            return 0.0
-        rows = np.arange(self.env.num_envs)
-        chunk, _ = observed_expert_chunk(
-            self.obs, rows, base.expert, base.corners, self.horizon, self.env.dt
-        )
-        return chunk
+    def _observed_labels(self, label: np.ndarray) -> np.ndarray:
+        """The labels to store for the expert's chunks `label` (B, H, 6), which it edits in
+        place: rows within `observed_teacher_radius` of their goal (true TE) whose views PnP
+        solves become the observed chunk, and a residual policy stores label minus it.
 
-    def _relabel_near_goal(self, label: np.ndarray) -> None:
-        """label (B, H, 6) in place: rows within `observed_teacher_radius` of their goal (true
-        TE) whose two views PnP solves get `observed_expert_chunk`."""
-        env = self.env
-        rows = np.flatnonzero(env.info()["te"] < self.observed_teacher_radius)
-        if rows.size:
-            chunk, solved = observed_expert_chunk(
-                self.obs, rows, env.expert_policy, env.board.corners, self.horizon, env.dt
-            )
-            label[rows[solved]] = chunk[solved]
+        One `observed_expert_chunk` per step serves both, on the rows that need it: every env
+        for a residual policy (its law's, so the stored correction is exactly zero inside the
+        radius), else the near ones (the env's expert law)."""
+        base, env = self.residual_base, self.env
+        if base is None and self.observed_teacher_radius == 0:
+            return label  # the plain run: nothing to solve
+        near = env.info()["te"] < self.observed_teacher_radius
+        if base is not None:
+            rows, law, corners = np.arange(env.num_envs), base.expert, base.corners
+        elif near.any():
+            rows, law, corners = np.flatnonzero(near), env.expert_policy, env.board.corners
+        else:
+            return label
+        chunk, solved = observed_expert_chunk(self.obs, rows, law, corners, self.horizon, env.dt)
+        take = solved & near[rows]
+        label[rows[take]] = chunk[take]
+        return label if base is None else label - chunk  # unsolved rows: the law's twist is 0
 
 
 def observed_expert_chunk(
@@ -173,8 +173,10 @@ def observed_expert_chunk(
     and solved (R,) bool.
     """
     x = obs.current[rows, -1]
-    T_cb, ok = board_poses(x, obs.valid[rows], corners)
+    # the goal first: `board_poses` keeps its last solve, which the student's pose encoder
+    # then reuses for the same current view
     T_db, ok_star = board_poses(obs.desired[rows], np.ones(x.shape[:2], dtype=bool), corners)
+    T_cb, ok = board_poses(x, obs.valid[rows], corners)
     solved = ok & ok_star
     chunk = np.zeros((len(rows), int(h), 6))
     T_cb, T_db = T_cb[solved], T_db[solved]
