@@ -141,3 +141,47 @@ def test_a_residual_policy_exports_with_its_law_added_by_onnx_policy(
     torch_twists = rollout(policy, 3)
     np.testing.assert_allclose(rollout(onnx_policy, 3), torch_twists, atol=1e-5, rtol=0)
     assert not np.allclose(torch_twists, rollout(inner, 3))
+
+
+def test_the_documented_graph_contract_reproduces_act_without_diffhead(tmp_path, tiny_policy):
+    """What the README tells a C++ stack to do, done with onnxruntime and OpenCV alone: PnP
+    (IPPE, then LM) of each view on the tag's corners, T_dc = T_db T_cb^-1, standard normal
+    noise, the first twist of the chunk; it gives the torch policy's twist."""
+    import cv2
+    import onnxruntime as ort
+
+    from diffhead.sim import ServoEnv, TagBoard
+
+    policy = tiny_policy("shortcut", n_act=1, with_pose="pnp-error")
+    path = policy.export_onnx(tmp_path / "p.onnx")
+    obs = ServoEnv(3, "A", seed=4).reset()
+    policy.reset()
+    expected = policy.act(obs)
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    meta = session.get_modelmeta().custom_metadata_map
+    assert meta["diffhead.inputs"] == '["current", "desired", "pose"]'
+    assert meta["diffhead.n_act"] == "1"
+    corners = TagBoard(tag_size=0.2).corners
+
+    def board_pose(x: np.ndarray) -> np.ndarray:  # T_cb (4, 4) from (4, 2) normalized corners
+        eye, no_dist = np.eye(3), np.zeros(4)
+        ok, rvec, tvec = cv2.solvePnP(corners, x, eye, no_dist, flags=cv2.SOLVEPNP_IPPE)
+        assert ok
+        rvec, tvec = cv2.solvePnPRefineLM(corners, x, eye, no_dist, rvec, tvec)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec[:, 0]
+        return T
+
+    pose = np.stack(
+        [
+            board_pose(d) @ np.linalg.inv(board_pose(c))
+            for c, d in zip(obs.current[:, -1], obs.desired, strict=True)
+        ]
+    )
+    generator = torch.Generator().manual_seed(policy.seed)
+    noise = torch.randn(3, int(meta["diffhead.noise_dim"]), generator=generator).numpy()
+    feed = {"current": obs.current, "desired": obs.desired, "pose": pose, "noise": noise}
+    (chunk,) = session.run(None, {k: v.astype(np.float32) for k, v in feed.items()})
+    assert chunk.shape == (3, policy.horizon, 6)
+    np.testing.assert_allclose(chunk[:, 0], expected, atol=1e-5, rtol=0)
