@@ -162,6 +162,15 @@ Set-A success under `detector` is at least `diffusionvs-shortcut`'s on 300 valid
 (seed 1), and at its 2 sampling steps at least its own at 8 (the issue's 10-step reference; a
 shortcut head samples in powers of two)."""
 
+PRESETS["diffusionvs-shortcut-w192"] = PRESETS["diffusionvs-shortcut"].replace(width=192)
+"""`diffusionvs-shortcut` at width 192, same recipe and budget. Timed before training (ad hoc,
+untrained weights, interleaved, one thread): a width-256 denoiser's weights (seven 256 x 256
+layers) do not stay in this CPU's 2 MB L2 cache across the two passes of a 2-step sample, and
+a width-192 one's do. It ships if its Set-A success under `detector` is at least
+`diffusionvs-shortcut`'s on 300 validation episodes of seed 11, and at its 2 sampling steps at
+least its own at 8 on the same episodes (the rule of `diffusionvs-shortcut-narrow`, on a seed
+no earlier choice has read)."""
+
 for _h in (2, 4):
     PRESETS[f"diffusionvs-shortcut-pnp-angle-h{_h}-abc"] = PRESETS[
         "diffusionvs-shortcut-pnp-angle-abc"
@@ -271,6 +280,7 @@ NOT_SHIPPED: dict[str, str] = {
     "diffusionvs-shortcut-pnp-angle-h4-abc": "missed its rule: level with "
     "diffusionvs-shortcut-pnp-abc on Set B and below it on C (97 / 88 % against 97 / 90 %, 300 "
     "episodes each, validation seed 1)",
+    "diffusionvs-shortcut-w192": "in training; its rule (in its docstring) has not run yet",
     "regression-pnp-angle-abc": "missed its rule: below regression-pnp-abc on Set C (B / C "
     "83 / 66 % against 81 / 69 %, 300 episodes each, validation seed 1)",
 }
