@@ -280,7 +280,9 @@ NOT_SHIPPED: dict[str, str] = {
     "diffusionvs-shortcut-pnp-angle-h4-abc": "missed its rule: level with "
     "diffusionvs-shortcut-pnp-abc on Set B and below it on C (97 / 88 % against 97 / 90 %, 300 "
     "episodes each, validation seed 1)",
-    "diffusionvs-shortcut-w192": "in training; its rule (in its docstring) has not run yet",
+    "diffusionvs-shortcut-w192": "missed its rule: one episode below diffusionvs-shortcut on "
+    "Set A (286 against 287 of 300 episodes, validation seed 11, detector), and at its 2 "
+    "sampling steps four below its own 8 (286 against 290); every miss a lost tag",
     "regression-pnp-angle-abc": "missed its rule: below regression-pnp-abc on Set C (B / C "
     "83 / 66 % against 81 / 69 %, 300 episodes each, validation seed 1)",
 }
