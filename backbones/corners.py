@@ -110,7 +110,7 @@ class CornerEncoder(nn.Module):
             if self.n_points < 4:
                 raise ValueError(f"a PnP pose needs at least 4 points, got {self.n_points}")
             self.pose_points = points
-        self._goal = None  # (goal corners' bytes, their board_poses): `estimate_pose`'s memo
+        self._goal_poses = None  # `estimate_pose`'s GoalPoses, made on its first call
         n = 2 * self.n_points
         self.feature_dim = (
             n * (self.n_obs + 1)
@@ -189,19 +189,18 @@ class CornerEncoder(nn.Module):
     def estimate_pose(self, obs: ServoObs) -> ServoObs:
         """obs with `pose` replaced by the PnP estimate of T_dc from its current (last frame)
         and desired corners (`diffhead.control.pnp.relative_pose`; identity where unsolved),
-        when this encoder has `pose_points`; obs itself otherwise. The goal view's pose is
-        solved again only when the goal corners change (an exact comparison). Needs OpenCV."""
+        when this encoder has `pose_points`; obs itself otherwise. An env's goal view is solved
+        again only when its goal corners change (`control.pnp.GoalPoses`). Needs OpenCV."""
         if self.pose_points is None:
             return obs
-        from diffhead.control.pnp import board_poses, relative_pose
+        from diffhead.control.pnp import GoalPoses, relative_pose
 
-        desired = np.ascontiguousarray(obs.desired, dtype=np.float64)
-        key = (desired.shape, desired.tobytes())
-        if self._goal is None or self._goal[0] != key:  # a goal is solved once, not per step
-            everything = np.ones(desired.shape[:2], dtype=bool)
-            self._goal = (key, board_poses(desired, everything, self.pose_points))
+        if self._goal_poses is None:
+            self._goal_poses = GoalPoses(self.pose_points)
+        desired = np.asarray(obs.desired)
+        goal = self._goal_poses(desired)
         pose, _ = relative_pose(
-            obs.current[:, -1], np.asarray(obs.valid), desired, self.pose_points, self._goal[1]
+            obs.current[:, -1], np.asarray(obs.valid), desired, self.pose_points, goal
         )
         return replace(obs, pose=pose)
 

@@ -115,7 +115,7 @@ def test_pnp_pose_encoder_reads_the_corners_not_the_privileged_pose():
     assert not np.allclose(plain.act(wrong), plain.act(exact))  # the true-pose encoder reads it
 
 
-def test_board_poses_serves_a_repeated_view_from_its_last_call(monkeypatch):
+def test_board_poses_serves_a_repeated_view_from_its_last_two_calls(monkeypatch):
     from diffhead.control import pnp
     from diffhead.sim import ServoEnv
     from diffhead.sim.board import as_board
@@ -137,6 +137,47 @@ def test_board_poses_serves_a_repeated_view_from_its_last_call(monkeypatch):
     other = pnp.board_poses(moved, valid, corners)
     assert solves == [1] and not np.array_equal(other[0][0], first[0][0])
     np.testing.assert_array_equal(other[0][1:], first[0][1:])
+    pnp.board_poses(x, valid, corners)  # the call before the last: still kept
+    assert solves == [1]
+    third = moved.copy()
+    third[1, 0, 0] += 1e-9
+    pnp.board_poses(third, valid, corners)  # a third view pushes out the oldest kept one
+    pnp.board_poses(x, valid, corners)
+    pnp.board_poses(moved, valid, corners)
+    assert solves == [1, 1, 1]
+
+
+def test_goal_poses_solves_only_the_goals_that_changed(monkeypatch):
+    from diffhead.control import pnp
+    from diffhead.sim import ServoEnv
+    from diffhead.sim.board import as_board
+
+    corners = as_board(None).corners
+    with ServoEnv(num_envs=4, observation="detector", seed=2) as env:
+        desired = env.reset(seed=2).desired
+        other = env.reset(seed=3).desired
+    everything = np.ones(desired.shape[:2], dtype=bool)
+    solve = pnp._solve_board_poses
+    solved_rows = []
+    monkeypatch.setattr(pnp, "_LAST_CALLS", {})  # no earlier test's solve serves these goals
+    monkeypatch.setattr(
+        pnp, "_solve_board_poses", lambda x, *a: solved_rows.append(len(x)) or solve(x, *a)
+    )
+    goals = pnp.GoalPoses(corners)
+    first = goals(desired)
+    for a, b in zip(first, solve(desired, everything, corners), strict=True):
+        np.testing.assert_array_equal(a, b)
+    first[0][:] = 0.0  # a caller's edits never reach the next call
+    np.testing.assert_array_equal(goals(desired.copy())[0], solve(desired, everything, corners)[0])
+    assert solved_rows == [4]  # the same goals again: nothing solved
+    mixed = desired.copy()
+    mixed[[1, 3]] = other[[1, 3]]  # two envs restarted with new goals
+    T_db, ok = goals(mixed)
+    assert solved_rows == [4, 2]
+    for a, b in zip((T_db, ok), solve(mixed, everything, corners), strict=True):
+        np.testing.assert_array_equal(a, b)
+    goals(mixed[:3])  # another number of envs: every goal solved anew
+    assert solved_rows == [4, 2, 3]
 
 
 @pytest.mark.parametrize(

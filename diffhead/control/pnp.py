@@ -20,23 +20,60 @@ def board_poses(
     in its own frame (z = 0 plane, metres). The pose is solved with planar IPPE on every valid
     corner (at least 4), then refined by Levenberg-Marquardt on the reprojection error.
     Returns T_cb (B, 4, 4) (board frame -> camera frame; identity where unsolved) and
-    solved (B,) bool. A call with the same inputs as the one before returns copies of its
-    result without solving again (an exact comparison of the bytes).
+    solved (B,) bool. A call with the same inputs as one of the last two returns copies of
+    its result without solving again (an exact comparison of the bytes).
     """
     x = np.ascontiguousarray(x, dtype=np.float64)
     valid = np.ascontiguousarray(valid, dtype=bool)
     corners = np.ascontiguousarray(corners, dtype=np.float64)
     key = (x.shape, corners.shape, x.tobytes(), valid.tobytes(), corners.tobytes())
-    last = _LAST_CALL.get("call")  # (inputs, T_cb, solved), read and written as one tuple
-    if last is None or last[0] != key:
-        last = (key, *_solve_board_poses(x, valid, corners))
-        _LAST_CALL["call"] = last
-    return last[1].copy(), last[2].copy()
+    calls = _LAST_CALLS.get("calls", ())  # ((inputs, T_cb, solved), ...), read and written whole
+    hit = next((call for call in calls if call[0] == key), None)
+    if hit is None:
+        hit = (key, *_solve_board_poses(x, valid, corners))
+    _LAST_CALLS["calls"] = (*(call for call in calls if call is not hit), hit)[-2:]
+    return hit[1].copy(), hit[2].copy()
 
 
-_LAST_CALL: dict = {}
-"""The inputs and result of the last `board_poses` call: a pose encoder and the visibility
-filter solve the same view in one control step, and the second gets the first's result."""
+_LAST_CALLS: dict = {}
+"""The inputs and results of the last two `board_poses` calls, the newest last. In one control
+step a pose encoder, a residual policy's law and the visibility filter all solve the same
+current view, and an online collector solves it too; a goal view's changed rows may be solved
+in between (`GoalPoses`). Each of them gets the first solve's result."""
+
+
+class GoalPoses:
+    """The board's pose in each env's goal view, kept between calls: a call solves again only
+    the envs whose goal corners changed since the last call (a goal is fixed for its episode,
+    and an online trainer restarts a few of its envs per step). The result is the same, bit
+    for bit, as `board_poses` of all the goal views with every corner taken as detected.
+
+    corners: (N, 3) the board's corners in its own frame (metres).
+    """
+
+    def __init__(self, corners: np.ndarray) -> None:
+        self.corners = np.ascontiguousarray(corners, dtype=np.float64)
+        self._desired: np.ndarray | None = None
+        self._T_db = self._solved = None
+
+    def __call__(self, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """desired (B, N, 2) normalized goal corners -> T_db (B, 4, 4), solved (B,) (copies)."""
+        desired = np.asarray(desired, dtype=np.float64)
+        if self._desired is None or self._desired.shape != desired.shape:
+            self._desired = desired.copy()
+            self._T_db = np.tile(np.eye(4), (len(desired), 1, 1))
+            self._solved = np.zeros(len(desired), dtype=bool)
+            changed = np.ones(len(desired), dtype=bool)
+        else:
+            changed = np.any(self._desired != desired, axis=(1, 2))
+        if changed.any():
+            rows = np.flatnonzero(changed)
+            everything = np.ones(desired[rows].shape[:-1], dtype=bool)
+            self._T_db[rows], self._solved[rows] = board_poses(
+                desired[rows], everything, self.corners
+            )
+            self._desired[rows] = desired[rows]
+        return self._T_db.copy(), self._solved.copy()
 
 
 def _solve_board_poses(

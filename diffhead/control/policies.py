@@ -27,7 +27,7 @@ from diffhead.control.laws import (
     pbvs_points,
     pbvs_pose,
 )
-from diffhead.control.pnp import board_points
+from diffhead.control.pnp import GoalPoses, board_points, camera_points
 from diffhead.obs import ServoObs
 
 EXPERT_LAWS = ("hybrid", "paper")
@@ -151,7 +151,7 @@ class PnPPBVS(_Stateless):
         self._board = as_board(board)
         self.gain, self.law = float(gain), law
         self._expert = Expert(gain=self.gain, law=law)
-        self._goal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # desired, P*, ok
+        self._goal_poses = GoalPoses(self._board.corners)  # each goal view solved once
 
     @property
     def board(self) -> dict:
@@ -172,36 +172,13 @@ class PnPPBVS(_Stateless):
         if obs.n_points != len(corners):
             raise ValueError(f"observations hold {obs.n_points} corners, the board {len(corners)}")
         P, ok = board_points(obs.current[:, -1], obs.valid, corners)
-        P_star, ok_star = self._goal_points(obs.desired, corners)
+        T_db, ok_star = self._goal_poses(obs.desired)
+        P_star = camera_points(T_db, corners)
         solved = ok & ok_star
         twist = np.zeros((obs.batch_size, 6))
         if solved.any():
             twist[solved] = self._expert.twist(P[solved], P_star[solved])
         return twist
-
-    def _goal_points(
-        self, desired: np.ndarray, corners: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """`board_points` of the goal views (B, N, 2), solved again only for envs whose goal
-        corners changed since the last call (a goal is fixed for its episode)."""
-        cache = self._goal
-        if cache is None or cache[0].shape != desired.shape:
-            changed = np.ones(len(desired), dtype=bool)
-            cache = (
-                desired.copy(),
-                np.zeros(desired.shape[:-1] + (3,)),
-                np.zeros(len(desired), bool),
-            )
-        else:
-            changed = np.any(cache[0] != desired, axis=(1, 2))
-        if changed.any():
-            rows = np.flatnonzero(changed)
-            cache[1][rows], cache[2][rows] = board_points(
-                desired[rows], np.ones(desired[rows].shape[:-1], dtype=bool), corners
-            )
-            cache[0][rows] = desired[rows]
-        self._goal = cache
-        return cache[1], cache[2]
 
     def __repr__(self) -> str:
         return (

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from diffhead.control.pnp import board_poses, camera_points
+from diffhead.control.pnp import GoalPoses, board_poses, camera_points
 from diffhead.geometry import se3_exp, se3_inv
 from diffhead.obs import ServoObs
 from diffhead.sim.rollout import SUCCESS_RE, SUCCESS_TE, Episodes
@@ -90,6 +90,7 @@ class Collector:
         self.env, self.policy, self.horizon = env, policy, int(horizon)
         self.observed_teacher_radius = float(observed_teacher_radius)
         self.residual_base = getattr(policy, "residual_base", None)
+        self._goal_poses = None  # the goal views' PnP, kept across steps once needed
         self.obs = env.reset(seed=seed)
         if policy is not None:
             policy.reset()
@@ -152,14 +153,26 @@ class Collector:
             rows, law, corners = np.flatnonzero(near), env.expert_policy, env.board.corners
         else:
             return label
-        chunk, solved = observed_expert_chunk(self.obs, rows, law, corners, self.horizon, env.dt)
+        if self._goal_poses is None:
+            self._goal_poses = GoalPoses(corners)
+        T_db, ok_star = self._goal_poses(self.obs.desired)
+        goal = T_db[rows], ok_star[rows]
+        chunk, solved = observed_expert_chunk(
+            self.obs, rows, law, corners, self.horizon, env.dt, goal
+        )
         take = solved & near[rows]
         label[rows[take]] = chunk[take]
         return label if base is None else label - chunk  # unsolved rows: the law's twist is 0
 
 
 def observed_expert_chunk(
-    obs: ServoObs, rows: np.ndarray, law, corners: np.ndarray, h: int, dt: float
+    obs: ServoObs,
+    rows: np.ndarray,
+    law,
+    corners: np.ndarray,
+    h: int,
+    dt: float,
+    goal: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The expert law rolled h steps from the board's PnP estimate in the observed views.
 
@@ -169,13 +182,16 @@ def observed_expert_chunk(
     The current view's pose T_cb is estimated from its detected corners and the goal's from
     all of its corners (`control.pnp.board_poses`); step k applies the law to the estimated
     points and moves the estimate as the camera would move, T_cb <- exp(xi_k dt)^-1 T_cb,
-    so chunk[:, 0] is `PnPPBVS(law)`'s twist. Returns chunk (R, h, 6) (zeros where unsolved)
-    and solved (R,) bool.
+    so chunk[:, 0] is `PnPPBVS(law)`'s twist. goal: the goal views' (T_db, solved) of the
+    rows when the caller keeps them (`control.pnp.GoalPoses`), else solved here. Returns chunk
+    (R, h, 6) (zeros where unsolved) and solved (R,) bool.
     """
     x = obs.current[rows, -1]
-    # the goal first: `board_poses` keeps its last solve, which the student's pose encoder
-    # then reuses for the same current view
-    T_db, ok_star = board_poses(obs.desired[rows], np.ones(x.shape[:2], dtype=bool), corners)
+    if goal is None:
+        goal = board_poses(obs.desired[rows], np.ones(x.shape[:2], dtype=bool), corners)
+    T_db, ok_star = goal
+    # the current view last: `board_poses` keeps its last solves, which the student's pose
+    # encoder and a residual policy's law then reuse for the same view
     T_cb, ok = board_poses(x, obs.valid[rows], corners)
     solved = ok & ok_star
     chunk = np.zeros((len(rows), int(h), 6))
