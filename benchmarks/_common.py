@@ -70,12 +70,15 @@ def median_ms(fn, reps: int, warmup: int = 5) -> float:
     return 1e3 * statistics.median(times)
 
 
-def two_views(obs):
-    """(obs, obs with its current corners moved by 1e-9) for timing act() on a fixed scene:
-    timed calls alternate between them, so that no call sees the view of the call before it,
-    as in a servo loop whose view changes every step (`control.pnp.board_poses` keeps its last
-    solve, and a repeated view would time that memo instead of a PnP)."""
-    return obs, replace(obs, current=obs.current + 1e-9)
+def servo_views(obs) -> list:
+    """Views of a fixed scene for timing act(): obs and copies with its current corners moved
+    by 1e-9, 2e-9, ..., one more than `control.pnp.board_poses` keeps of its last solves.
+    Timed calls cycle through them, so that no call sees a view of the calls just before it,
+    as in a servo loop whose view changes every step: a kept view would time that memo
+    instead of a PnP."""
+    from diffhead.control.pnp import KEPT_CALLS
+
+    return [replace(obs, current=obs.current + 1e-9 * i) for i in range(KEPT_CALLS + 1)]
 
 
 def markdown_table(header: list[str], rows: list[list]) -> str:

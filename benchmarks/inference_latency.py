@@ -7,10 +7,11 @@ encoder stays eager in front of its traced sample-and-decode), "onnx" (`export_o
 (`policy.compile(1, backend="aoti")`, tens of seconds per compile) for the policies in
 AOTI_POLICIES at batch 1.
 Each timed call is an act() that plans a new chunk (see `planning_act_s`), at batch 1 and 256,
-on fixed Set-A observations (two that alternate, so that no call repeats the view of the one
-before it, as in a servo loop); medians over `--reps` calls, timed in `--rounds` rounds that
-visit every policy and path in turn (`interleaved_act_ms`). Ratios to the regression policy of
-the same family (corner: `regression`; graph: `graphvs`) are taken on the same path in this run.
+on fixed Set-A observations (a few that take turns, so that no call repeats the view of the
+calls just before it, as in a servo loop); medians over `--reps` calls, timed in `--rounds`
+rounds that visit every policy and path in turn (`interleaved_act_ms`). Ratios to the
+regression policy of the same family (corner: `regression`; graph: `graphvs`) are taken on the
+same path in this run.
 A row may be a `noise.py` row name (`diffusionvs-shortcut-pnp-abc@samples=8`: 8 draws averaged;
 `@visibility` last: every path's act() behind `control.VisibilityFilter`, whose PnP on the
 current view and projection are timed with it).
@@ -30,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import markdown_table, two_views, write_result
+from _common import markdown_table, servo_views, write_result
 from noise import make_policy
 
 from diffhead.adapters.deploy import OnnxPolicy
@@ -62,8 +63,8 @@ def _servo_policy(policy):
 
 
 def planning_act_s(policy, views, reps: int) -> list[float]:
-    """Seconds of `reps` act() calls that plan, alternating between the two observations
-    `views` (`_common.two_views`): with n_act > 1 every env's queue is expired before each
+    """Seconds of `reps` act() calls that plan, cycling through the observations `views`
+    (`_common.servo_views`): with n_act > 1 every env's queue is expired before each
     call (untimed; a corner policy keeps no other state), with n_act = 1 (the recurrent graph
     policies) every call plans anyway and the memory carries on."""
     everyone = np.ones(views[0].batch_size, dtype=bool)
@@ -72,7 +73,7 @@ def planning_act_s(policy, views, reps: int) -> list[float]:
     for i in range(reps):
         if n_act > 1:
             policy.reset(everyone)
-        obs = views[i % 2]
+        obs = views[i % len(views)]
         t = time.perf_counter()
         policy.act(obs)
         times.append(time.perf_counter() - t)
@@ -108,7 +109,7 @@ def main() -> None:
         runners = {}
         for name in POLICIES:
             eager = make_policy(name)
-            obs = two_views(ServoEnv(b, "A", board=as_board(eager.board), seed=3).reset())
+            obs = servo_views(ServoEnv(b, "A", board=as_board(eager.board), seed=3).reset())
             runners[(name, "eager")] = (eager, obs)
             compiled = make_policy(name)
             t = time.perf_counter()

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 import torch
-from _common import markdown_table, two_views, write_result
+from _common import markdown_table, servo_views, write_result
 
 from diffhead.adapters import ServoPolicy
 from diffhead.bench import evaluate
@@ -39,11 +39,11 @@ SETTINGS = (
 def latency(policy: ServoPolicy, calls: int = 400) -> tuple[float, float]:
     """(ms of an act() call that samples a chunk, mean ms per act() call) at batch 1."""
     env = ServoEnv(1, "A", seed=3)
-    views = two_views(env.reset(seed=3))
+    views = servo_views(env.reset(seed=3))
     policy.reset()
     sampling, every = [], []
     for i in range(calls):
-        obs = views[i % 2]
+        obs = views[i % len(views)]
         t = time.perf_counter()
         policy.act(obs)
         dt = time.perf_counter() - t

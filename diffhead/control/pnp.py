@@ -31,15 +31,19 @@ def board_poses(
     hit = next((call for call in calls if call[0] == key), None)
     if hit is None:
         hit = (key, *_solve_board_poses(x, valid, corners))
-    _LAST_CALLS["calls"] = (*(call for call in calls if call is not hit), hit)[-2:]
+    _LAST_CALLS["calls"] = (*(call for call in calls if call is not hit), hit)[-KEPT_CALLS:]
     return hit[1].copy(), hit[2].copy()
 
 
+KEPT_CALLS = 2
+"""How many of its last calls `board_poses` keeps (a benchmark that times PnP cycles through
+one view more than this, so that no call is served from them)."""
+
 _LAST_CALLS: dict = {}
-"""The inputs and results of the last two `board_poses` calls, the newest last. In one control
-step a pose encoder, a residual policy's law and the visibility filter all solve the same
-current view, and an online collector solves it too; a goal view's changed rows may be solved
-in between (`GoalPoses`). Each of them gets the first solve's result."""
+"""The inputs and results of the last `KEPT_CALLS` `board_poses` calls, the newest last. In
+one control step a pose encoder, a residual policy's law and the visibility filter all solve
+the same current view, and an online collector solves it too; a goal view's changed rows may
+be solved in between (`GoalPoses`). Each of them gets the first solve's result."""
 
 
 class GoalPoses:
