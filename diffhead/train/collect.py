@@ -190,8 +190,8 @@ def observed_expert_chunk(
     if goal is None:
         goal = board_poses(obs.desired[rows], np.ones(x.shape[:2], dtype=bool), corners)
     T_db, ok_star = goal
-    # the current view last: `board_poses` keeps its last solves, which the student's pose
-    # encoder and a residual policy's law then reuse for the same view
+    # `board_poses` keeps this solve: the student's pose encoder and a residual policy's law
+    # reuse it for the same view
     T_cb, ok = board_poses(x, obs.valid[rows], corners)
     solved = ok & ok_star
     chunk = np.zeros((len(rows), int(h), 6))
