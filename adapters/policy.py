@@ -141,6 +141,7 @@ class ServoPolicy(nn.Module):
         self.residual = residual
         self.residual_base = None if residual is None else residual_base(residual, board)
         self.safety = None
+        self.corner_filter = None
         self.card: dict | None = None  # set by `load` from the checkpoint, saved with it
 
     def __repr__(self) -> str:
@@ -154,6 +155,7 @@ class ServoPolicy(nn.Module):
             f"ServoPolicy({name + ': ' if name else ''}{type(self.encoder).__name__}, {what}, "
             f"horizon={self.horizon}, n_act={self.n_act}"
             + (f", residual on {self.residual}" if self.residual else "")
+            + (", corner filter" if self._corner_filter is not None else "")
             + ")"
         )
 
@@ -167,7 +169,10 @@ class ServoPolicy(nn.Module):
 
         `reset()` (no mask) also frees the batch size: the next act() may bring any number
         of envs, whereas act() between resets refuses a batch of another size (ValueError).
+        A corner filter forgets those envs' estimates.
         """
+        if self._corner_filter is not None:
+            self._corner_filter.reset(None if mask is None else np.asarray(mask))
         if mask is None or self._queue.next is None:
             self._queue.clear()
             self._state = None
@@ -209,7 +214,50 @@ class ServoPolicy(nn.Module):
             twist = self._act_eager(obs)
         if self.residual_base is not None:
             twist = twist + self.residual_base.act(obs)
-        return twist if self._safety is None else self._safety.filter(twist, obs)
+        if self._safety is not None:
+            twist = self._safety.filter(twist, obs)
+        if self._corner_filter is not None:
+            self._corner_filter.commanded(twist)
+        return twist
+
+    def executed(self, twist: np.ndarray) -> None:
+        """The twists (B, 6) (m/s, rad/s) the robot executed this step, where they differ from
+        what act() returned (a speed clamp, a saturating joint, an expert taking over): the
+        corner filter predicts the next frame from them. Nothing to do without one."""
+        if self._corner_filter is not None:
+            self._corner_filter.commanded(twist)
+
+    @property
+    def corner_filter(self) -> dict | None:
+        """The filter the current corners pass through before anything of the policy reads
+        them: None (default), or the settings of a `control.filtered.CornerFilter` on the
+        policy's board (`{}` for its defaults; `{"latency": 1}` for a camera whose corners
+        are a frame old). The network, the residual law and the safety filter then read the
+        corners projected at the filtered pose of the board, which averages a camera's
+        per-frame jitter over frames. A deployment setting: saved in the checkpoint and set
+        again by `load`. Each act() (or `observe`) is then one frame of a stream: call it once
+        per step, and `executed` where the robot did not run the twist act() returned.
+        Only for policies of one frame (`n_obs` 1)."""
+        f = self.__dict__.get("_corner_filter")
+        return None if f is None else f.settings()
+
+    @corner_filter.setter
+    def corner_filter(self, settings: dict | None) -> None:
+        if settings is not None:
+            if not isinstance(settings, dict):
+                raise TypeError(
+                    f"corner_filter must be None or a dict of CornerFilter settings, got "
+                    f"{type(settings).__name__}"
+                )
+            if self.n_obs != 1:
+                raise ValueError(
+                    f"a corner filter needs a policy of one frame (n_obs 1); this one reads "
+                    f"{self.n_obs}"
+                )
+            from diffhead.control.filtered import CornerFilter
+
+            settings = CornerFilter(self.board, **settings)
+        self.__dict__["_corner_filter"] = settings
 
     @property
     def safety(self) -> str | None:
@@ -242,11 +290,15 @@ class ServoPolicy(nn.Module):
             out["sampling"] = dict(self.decoder.sampling)
         if self.safety is not None:
             out["safety"] = self.safety
+        if self.corner_filter is not None:
+            out["corner_filter"] = self.corner_filter
         return out
 
     def apply_deploy_settings(self, settings: dict) -> None:
         """Set what `deploy_settings` returns (strict: unknown keys refused)."""
-        check_keys(settings, "deploy settings", (), ("samples", "sampling", "safety"))
+        check_keys(
+            settings, "deploy settings", (), ("samples", "sampling", "safety", "corner_filter")
+        )
         if "samples" in settings:
             set_samples(self.decoder, settings["samples"])
         if "sampling" in settings:
@@ -258,6 +310,8 @@ class ServoPolicy(nn.Module):
             self.decoder.sampling = dict(sampling)
         if "safety" in settings:
             self.safety = settings["safety"]
+        if "corner_filter" in settings:
+            self.corner_filter = settings["corner_filter"]
 
     def _act_eager(self, obs: ServoObs) -> np.ndarray:
         x = obs_to_tensors(obs, self._dtype())
@@ -279,9 +333,13 @@ class ServoPolicy(nn.Module):
         return self._queue.pop(ok)
 
     def observe(self, obs: ServoObs) -> ServoObs:
-        """The observation as the network reads it: for an encoder that estimates the pose
-        from the corners (`CornerEncoder(pose_points=...)`), obs with `pose` replaced by that
-        estimate; obs itself otherwise. The online collector stores what this returns."""
+        """The observation as the network reads it: its corners through the corner filter
+        when the policy has one (`corner_filter`: a frame of a stream, once per step); for an
+        encoder that estimates the pose from the corners (`CornerEncoder(pose_points=...)`),
+        `pose` replaced by that estimate; obs itself otherwise. The online collector stores
+        what this returns."""
+        if self._corner_filter is not None:
+            obs = self._corner_filter(obs)
         estimate = getattr(self.encoder, "estimate_pose", None)
         return obs if estimate is None else estimate(obs)
 
@@ -563,6 +621,7 @@ class ServoPolicy(nn.Module):
         net: nn.Module | None = None,
         samples: int | None = None,
         safety: str | None = _KEEP,
+        corner_filter: dict | None = _KEEP,
     ) -> ServoPolicy:
         """Load a checkpoint by path, or a shipped one by name (`diffhead.models()`;
         "default" is `diffhead.cards.DEFAULT_POLICY`, the one to use for a real camera).
@@ -574,6 +633,8 @@ class ServoPolicy(nn.Module):
         samples: draws averaged per plan (`decoder.samples`), in place of the checkpoint's.
         safety: the safety filter (`ServoPolicy.safety`: None or "visibility"), in place of
             the checkpoint's.
+        corner_filter: the corner filter (`ServoPolicy.corner_filter`: None or its settings),
+            in place of the checkpoint's.
         net: for a checkpoint of a user's network (`from_net`), a fresh instance of it, into
             which the weights are loaded (no code is ever imported or unpickled from a file):
             `ServoPolicy.load("run/policy", net=MyNet(...))`. Its decoder may be its own
@@ -628,6 +689,8 @@ class ServoPolicy(nn.Module):
         policy.name = Path(str(name_or_path)).name  # for repr and reports; not saved
         if safety is not _KEEP:
             policy.safety = safety
+        if corner_filter is not _KEEP:
+            policy.corner_filter = corner_filter
         return policy.eval()
 
 

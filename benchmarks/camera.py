@@ -17,6 +17,7 @@ Cells are merged into the output file, so parts can be run separately:
     .venv/bin/python benchmarks/camera.py --rows classical \\
         --observations gaussian:0.5:0 gaussian:1:0 detector:camera   # -> results/camera.json
     .venv/bin/python benchmarks/camera.py --rows diffusionvs-pnp-abc --observations rendered:camera
+    .venv/bin/python benchmarks/camera.py --rows default@kf     # the default behind its filter
 """
 
 from __future__ import annotations
@@ -46,13 +47,31 @@ def camera_latency(observation: str) -> int:
 
 
 def make_row(name: str, observation: str):
-    """A controller (a filtered one set to the observation's latency) or a shipped policy."""
+    """A controller (a filtered one set to the observation's latency), or a checkpoint (a
+    shipped name or a path) as it was saved, then any of these options, each after an `@`:
+    `samples=<k>` (draws averaged per plan), `visibility` (its safety filter), `kf` (behind
+    its corner filter, `ServoPolicy.corner_filter`, set to the observation's latency, as a
+    user configures it), e.g. `runs/x/policy@samples=8@visibility@kf`."""
     if name in FILTERED:
         law = "hybrid" if name == "pnp-hybrid-kf" else "paper"
         return FilteredPnPPBVS(law=law, latency=camera_latency(observation))
     if name in CLASSICAL:
         return make_controller(name)
-    return ServoPolicy.load(name)
+    base, *options = name.split("@")
+    policy = ServoPolicy.load(base)
+    for option in options:
+        if option.startswith("samples="):
+            policy.decoder.samples = int(option.removeprefix("samples="))
+        elif option == "visibility":
+            policy.safety = "visibility"
+        elif option == "kf":
+            latency = camera_latency(observation)
+            policy.corner_filter = {**(policy.corner_filter or {}), "latency": latency}
+        else:
+            raise ValueError(
+                f"unknown row option {option!r} in {name!r}; valid: samples=<k>, visibility, kf"
+            )
+    return policy
 
 
 def cell(name: str, set_name: str, observation: str, trials: int, seed: int) -> dict:
@@ -109,21 +128,25 @@ def main() -> None:
         if r not in ("classical", "learned", "all"):
             rows.append(r)
     path = RESULTS / f"{args.name}.json"
-    old = json.loads(path.read_text()) if path.is_file() else {}
-    results: dict[str, dict] = old.get("results", {})
+    measured: dict[str, dict] = {}
     for row in dict.fromkeys(rows):
-        results.setdefault(row, {})
+        measured.setdefault(row, {})
         for obs in args.observations:
             trials = args.rendered_trials if obs.startswith("rendered") else args.trials
             for set_name in args.sets:
                 c = cell(row, set_name, obs, trials, args.seed)
-                results[row][f"{set_name}/{obs}"] = c
+                measured[row][f"{set_name}/{obs}"] = c
                 print(
                     f"{row:28s} {set_name}/{obs:16s} SR {100 * c['sr']:5.1f} %  TE succ "
                     f"median {c['success_te_mm']['median'] or float('nan'):.2f} mm  "
                     f"{c['wall_s']:.0f} s  {c['failures']['causes']}",
                     flush=True,
                 )
+    # read now, not at the start: another invocation may have merged its rows meanwhile
+    old = json.loads(path.read_text()) if path.is_file() else {}
+    results: dict[str, dict] = old.get("results", {})
+    for row, cells in measured.items():
+        results.setdefault(row, {}).update(cells)
     keys = sorted({k for r in results.values() for k in r}, key=lambda k: (k[2:], k[0]))
     table = [
         [row] + [f"{100 * results[row][k]['sr']:.0f}" if k in results[row] else "" for k in keys]

@@ -9,7 +9,8 @@ what the policy reads, what it is for, its measured success rate (with the obser
 the episodes and the deployment setting it was measured with) and the command that measured
 it. The default policy (`diffhead.cards.DEFAULT_POLICY`) also gets the deployment settings
 its figures were measured with (`DEFAULT_DEPLOY`: the mean of 8 draws per plan behind the
-visibility filter), which `ServoPolicy.load` restores.
+visibility filter), which `ServoPolicy.load` restores, and so does the camera policy
+(`DEPLOY`: the same and its corner filter).
 
 Where a checkpoint's weights file embeds its config (the loader prefers the embedded one),
 both files are written: the tensors as they were read, the config with its card
@@ -48,6 +49,14 @@ CHECKPOINTS = ROOT / "diffhead" / "checkpoints"
 DEFAULT_DEPLOY = {"samples": 8, "safety": "visibility"}
 """The default policy's setting in its figures: the mean of 8 draws per plan, behind
 `control.VisibilityFilter` (the `@samples=8@visibility` row of noise_residual.json)."""
+CAMERA_POLICY = "diffusionvs-shortcut-pnp-residual-kf-abc"
+DEPLOY = {
+    DEFAULT_POLICY: DEFAULT_DEPLOY,
+    CAMERA_POLICY: {**DEFAULT_DEPLOY, "corner_filter": {"latency": 1}},
+}
+"""The deployment settings each such checkpoint's figures were measured with (`ServoPolicy.
+deploy_settings`); the corner filter's other parameters are `FILTER_DEFAULTS`, filled in as
+the policy records them."""
 
 CORNERS = "the 4 corners of one 0.2 m AprilTag in the current and the goal view"
 PNP = CORNERS + " + the pose PnP estimates from them (nothing privileged)"
@@ -76,6 +85,8 @@ COMMANDS = {
     "pnp-hybrid@visibility --rendered "
     "diffusionvs-shortcut-pnp-residual-abc@samples=8@visibility --name noise_residual",
     "table1": "python benchmarks/table1.py",
+    "camera": f"python benchmarks/camera.py --rows {CAMERA_POLICY}@kf --observations "
+    "gaussian:0.5:0 gaussian:1:0 detector:camera",
     "table3": "diffhead --threads 2 compare --sets A B C --trials 100 "
     "--out benchmarks/results/table3.json",
     "ddpm_diagnosis": "python benchmarks/ddpm_diagnosis.py",
@@ -104,6 +115,16 @@ SPECS: dict[str, Spec] = {
         "noise_residual",
         row="diffusionvs-shortcut-pnp-residual-abc@samples=8@visibility",
         setting="8 draws averaged per plan behind the visibility filter, as it loads",
+    ),
+    CAMERA_POLICY: Spec(
+        PNP + "; adds the pnp-hybrid law's twist to its network's (a residual policy); the "
+        "corners through its Kalman corner filter (ServoPolicy.corner_filter), over frames",
+        "the default fine-tuned behind the corner filter on the camera model: for a camera "
+        "whose corners jitter frame to frame (set the filter's latency to your camera's)",
+        "camera",
+        row=f"{CAMERA_POLICY}@kf",
+        setting="8 draws averaged per plan behind the visibility filter and the corner filter "
+        "at the camera's latency, as it loads",
     ),
     "diffusionvs-shortcut-pnp-abc": Spec(
         PNP + ", and that pose's error as features",
@@ -185,6 +206,17 @@ def measured(name: str, spec: Spec) -> str:
             f"{' / '.join(sets)} under the detector model ({cfg['criterion']}; "
             f"{cfg['trials']} episodes per set, seed {cfg['seed']}{setting}), {where}"
         )
+    if spec.source == "camera":
+        cells = data["results"][row]
+        cfg = data["config"]
+        parts = [
+            f"{_percent([cells[f'{s}/{obs}']['sr'] for s in 'ABC'])} under {obs}"
+            for obs in ("gaussian:0.5:0", "gaussian:1:0", "detector:camera")
+        ]
+        return (
+            f"SR {'; '.join(parts)} on Set A / B / C ({cfg['criterion']}; "
+            f"{cfg['trials']['analytic']} episodes per set, seed {cfg['seed']}{setting}), {where}"
+        )
     if spec.source == "table1":
         r = data["results"][row]
         return (
@@ -222,8 +254,10 @@ def card(name: str) -> dict:
 def updated_config(name: str, config: dict) -> dict:
     """`config` with its card (and the default policy's deployment settings) set."""
     new = {**config, "card": card(name)}
-    if name == DEFAULT_POLICY:
-        new["deploy"] = dict(DEFAULT_DEPLOY)
+    if name in DEPLOY:
+        policy = ServoPolicy.from_config(config)  # its settings as the policy records them
+        policy.apply_deploy_settings(DEPLOY[name])
+        new["deploy"] = policy.deploy_settings()
     return new
 
 

@@ -240,7 +240,8 @@ class OnnxPolicy:
     pose_points=)`) is estimated here with OpenCV, and a residual policy's law (`ServoPolicy(
     residual=...)`, recorded in the file) runs here in numpy, added to the graph's twist as
     `ServoPolicy.act` adds it; its safety filter (`ServoPolicy.safety`, recorded in the file's
-    deployment settings) runs last, as in `ServoPolicy.act`. The draws averaged per plan are
+    deployment settings) runs last, as in `ServoPolicy.act`, and its corner filter
+    (`ServoPolicy.corner_filter`, recorded there too) first. The draws averaged per plan are
     in the graph. `dtype` is the graph's numpy float type.
     """
 
@@ -278,7 +279,14 @@ class OnnxPolicy:
         self.reader = str(encoder.get("class") or encoder.get("type") or "this policy")
         self.board = config["board"]  # the exported policy's board config (None: one 0.2 m tag)
         points = _pose_points(config.get("encoder"), self.n_points)
-        self._observe = (lambda obs: obs) if points is None else PoseEstimator(points)
+        self._estimate_pose = (lambda obs: obs) if points is None else PoseEstimator(points)
+        settings = (config.get("deploy") or {}).get("corner_filter")  # `ServoPolicy`'s
+        if settings is None:
+            self.corner_filter = None
+        else:
+            from diffhead.control.filtered import CornerFilter
+
+            self.corner_filter = CornerFilter(self.board, **settings)
         self.can_act = meta.get("diffhead.can_act", "all")  # the encoder's rule (from_net's)
         residual = config.get("residual")
         self.residual_base = None if residual is None else residual_base(residual, self.board)
@@ -309,6 +317,8 @@ class OnnxPolicy:
 
         As `ServoPolicy.reset`: only `reset()` lets the next act() bring another batch size.
         """
+        if self.corner_filter is not None:
+            self.corner_filter.reset(None if mask is None else np.asarray(mask))
         if mask is None or self._queue.next is None:
             self._queue.clear()
             if mask is None:
@@ -327,7 +337,9 @@ class OnnxPolicy:
                 f"this policy reads n_obs={self.n_obs} frames of {self.n_points} "
                 f"points, got {obs.n_obs} of {obs.n_points}"
             )
-        obs = self._observe(obs)
+        if self.corner_filter is not None:
+            obs = self.corner_filter(obs)
+        obs = self._estimate_pose(obs)
         self._queue.start(obs.batch_size)
         valid = np.asarray(obs.valid, dtype=bool)
         ok = valid.any(axis=-1) if self.can_act == "any" else valid.all(axis=-1)
@@ -343,7 +355,17 @@ class OnnxPolicy:
         twist = self._queue.pop(ok)
         if self.residual_base is not None:
             twist = twist + self.residual_base.act(obs)
-        return twist if self.safety is None else self.safety.filter(twist, obs)
+        if self.safety is not None:
+            twist = self.safety.filter(twist, obs)
+        if self.corner_filter is not None:
+            self.corner_filter.commanded(twist)
+        return twist
+
+    def executed(self, twist: np.ndarray) -> None:
+        """As `ServoPolicy.executed`: the twists (B, 6) the robot ran this step, for the
+        corner filter's prediction (nothing to do without one)."""
+        if self.corner_filter is not None:
+            self.corner_filter.commanded(twist)
 
     def __repr__(self) -> str:
         return f"OnnxPolicy(n_act={self.n_act}, noise={self.noise!r})"

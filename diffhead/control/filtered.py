@@ -31,6 +31,10 @@ T_cb (4x4), with a covariance Sigma (6x6) on its left perturbation T = exp(eps) 
 Latency: with corners `latency` frames old, the filter runs at the frames' time and the law
 reads its estimate moved on by the `latency` twists commanded since (a Smith predictor).
 
+`BoardTracker` runs the filter on a stream of observations with that latency; `CornerFilter`
+gives any policy that reads corners the same estimate (`ServoPolicy.corner_filter`): the
+board's corners projected at it replace the frame's.
+
 `FilteredPnPPBVS` (registered as "pnp-pbvs-kf" and "pnp-hybrid-kf") applies the paper's law (or
 the hybrid law) to the filtered board corners and the goal view's PnP corners, with ViSP's
 adaptive gain (vpAdaptiveGain): lambda(x) = (l0 - l_inf) exp(-l0' x / (l0 - l_inf)) + l_inf,
@@ -42,6 +46,8 @@ see `FILTER_DEFAULTS` and docs/camera.md.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from diffhead.control.defaults import BOARD_CLEARANCE, DT, HYBRID_IMAGE_WEIGHT
@@ -52,6 +58,9 @@ from diffhead.obs import ServoObs
 
 __all__ = [
     "FILTER_DEFAULTS",
+    "KALMAN_PARAMS",
+    "BoardTracker",
+    "CornerFilter",
     "FilteredPnPPBVS",
     "PoseKalman",
     "adaptive_gain",
@@ -191,6 +200,91 @@ class PoseKalman:
             self.started[rows] = True
 
 
+KALMAN_PARAMS = ("corner_std", "q_t", "q_r", "q_motion", "gate", "max_rejects")
+"""The `FILTER_DEFAULTS` of the filter itself (the rest are the anchor's gain)."""
+
+
+def _filter_params(params: dict, allowed: tuple[str, ...]) -> dict:
+    """`FILTER_DEFAULTS` restricted to `allowed`, overridden by `params`, each checked."""
+    unknown = set(params) - set(allowed)
+    if unknown:
+        raise ValueError(
+            f"unknown filter parameters {sorted(unknown)}; valid: {', '.join(allowed)}"
+        )
+    p = {k: FILTER_DEFAULTS[k] for k in allowed} | dict(params)
+    for name in allowed:
+        value = p[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"filter parameter {name} must be a number, got {value!r}")
+        if not np.isfinite(value) or (name != "gain_slope" and value < 0):
+            raise ValueError(f"filter parameter {name} must be a number >= 0, got {value}")
+    return p
+
+
+def _check_timing(latency: object, dt: float) -> None:
+    if isinstance(latency, bool) or not isinstance(latency, (int, np.integer)) or latency < 0:
+        raise ValueError(f"latency must be an int of frames >= 0, got {latency!r}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive time in seconds, got {dt}")
+
+
+class BoardTracker:
+    """`PoseKalman` run frame by frame on a stream of observations, with the twists commanded
+    since each frame: the board's pose in each env's camera now (see the module doc).
+
+    corners: (N, 3) the board's corners (board frame, m); latency: frames between an
+    exposure and the step reading it; dt: the control period (s); params: `KALMAN_PARAMS`.
+
+    Per step: `track(obs)` predicts with the twist commanded `latency` + 1 steps ago, fuses
+    the frame and returns the estimate moved on by the `latency` twists commanded since;
+    `commanded(twist)` then records this step's twist (called again, it replaces it: the
+    twist a robot executed, when it differs from the one a policy returned).
+    """
+
+    def __init__(self, corners: np.ndarray, latency: int, dt: float, params: dict) -> None:
+        self.filter = PoseKalman(corners, **{k: params[k] for k in KALMAN_PARAMS})
+        self.latency, self.dt = int(latency), float(dt)
+        self._twists: np.ndarray | None = None  # (B, latency + 1, 6), oldest first
+
+    @property
+    def started(self) -> np.ndarray:
+        """(B,) bool: envs the filter has an estimate for."""
+        return self.filter.started
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        if mask is not None and np.asarray(mask).dtype != bool:
+            raise ValueError(f"reset mask must be a bool array, got dtype {np.asarray(mask).dtype}")
+        self.filter.reset(mask)
+        if self._twists is not None:
+            self._twists[slice(None) if mask is None else mask] = 0.0
+
+    def track(self, obs: ServoObs) -> np.ndarray:
+        """T_cb (B, 4, 4): the board in each camera now (meaningful where `started`)."""
+        B = obs.batch_size
+        if self._twists is None or len(self._twists) != B:
+            self._twists = np.zeros((B, self.latency + 1, 6))
+        f = self.filter
+        f.ensure(B)
+        # the frame's time is `latency` steps back: the motion since the filter's last frame is
+        # the twist commanded latency + 1 steps ago
+        f.predict(np.where(f.started[:, None], self._twists[:, 0], 0.0), self.dt)
+        f.update(np.asarray(obs.current[:, -1], dtype=np.float64), np.asarray(obs.valid))
+        T_now = f.T
+        for j in range(1, self.latency + 1):
+            T_now = se3_inv(se3_exp(self._twists[:, j] * self.dt)) @ T_now
+        self._twists = np.concatenate([self._twists[:, 1:], np.zeros((B, 1, 6))], axis=1)
+        return T_now
+
+    def commanded(self, twist: np.ndarray) -> None:
+        """This step's twist (B, 6) (m/s, rad/s), after `track`."""
+        if self._twists is None:
+            raise RuntimeError("commanded() before any track(): no step to record a twist for")
+        twist = np.asarray(twist, dtype=np.float64)
+        if twist.shape != (len(self._twists), 6):
+            raise ValueError(f"twist must be ({len(self._twists)}, 6), got {twist.shape}")
+        self._twists[:, -1] = twist
+
+
 class FilteredPnPPBVS:
     """PnP-PBVS through `PoseKalman` with ViSP's adaptive gain (see the module doc).
 
@@ -201,12 +295,10 @@ class FilteredPnPPBVS:
     Envs whose goal view or first frame cannot be solved get a zero twist. Reads no
     privileged field.
 
-    Limitation: the filter predicts with the twist this act() returned, not the one executed.
-    Behind a wrapper that changes the twist (`VisibilityFilter`, a speed clamp, a robot that
-    saturates), the prediction is off by the difference and the estimate lags until the
-    corners correct it; run the filtered anchor without the visibility filter (its law
-    already keeps the corners in view with law="hybrid"), or feed it only twists that are
-    executed as returned.
+    The filter predicts with the twist this act() returned. Where the robot runs another one
+    (a speed clamp, a joint that saturates), give it with `executed(twist)` after act(), or
+    the estimate lags until the corners correct it; `VisibilityFilter` in front of it does
+    so itself.
     """
 
     n_obs = 1
@@ -224,19 +316,8 @@ class FilteredPnPPBVS:
 
         if law not in LAWS:
             raise ValueError(f"unknown law {law!r}; choose one of {', '.join(LAWS)}")
-        unknown = set(params) - set(FILTER_DEFAULTS)
-        if unknown:
-            raise ValueError(
-                f"unknown filter parameters {sorted(unknown)}; valid: {', '.join(FILTER_DEFAULTS)}"
-            )
-        if isinstance(latency, bool) or not isinstance(latency, (int, np.integer)) or latency < 0:
-            raise ValueError(f"latency must be an int of frames >= 0, got {latency!r}")
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a positive time in seconds, got {dt}")
-        p = {**FILTER_DEFAULTS, **params}
-        for name in FILTER_DEFAULTS:
-            if not np.isfinite(p[name]) or (name != "gain_slope" and p[name] < 0):
-                raise ValueError(f"filter parameter {name} must be a number >= 0, got {p[name]}")
+        p = _filter_params(params, tuple(FILTER_DEFAULTS))
+        _check_timing(latency, dt)
         a = p["gain_zero"] - p["gain_inf"]
         if abs(a) > 1e-12 and not p["gain_slope"] / a > 0:
             raise ValueError(
@@ -248,16 +329,8 @@ class FilteredPnPPBVS:
         self._board = as_board(board)
         self.law, self.latency, self.dt = law, int(latency), float(dt)
         self._goal_poses = GoalPoses(self._board.corners)
-        self.filter = PoseKalman(
-            self._board.corners,
-            p["corner_std"],
-            p["q_t"],
-            p["q_r"],
-            p["q_motion"],
-            p["gate"],
-            int(p["max_rejects"]),
-        )
-        self._twists: np.ndarray | None = None  # (B, latency + 1, 6), oldest first
+        self.tracker = BoardTracker(self._board.corners, latency, dt, p)
+        self.filter = self.tracker.filter
         self.estimate: np.ndarray | None = None
 
     @property
@@ -269,11 +342,7 @@ class FilteredPnPPBVS:
         return self._board.corners
 
     def reset(self, mask: np.ndarray | None = None) -> None:
-        if mask is not None and np.asarray(mask).dtype != bool:
-            raise ValueError(f"reset mask must be a bool array, got dtype {np.asarray(mask).dtype}")
-        self.filter.reset(mask)
-        if self._twists is not None:
-            self._twists[slice(None) if mask is None else mask] = 0.0
+        self.tracker.reset(mask)
 
     def unit_twist(self, P: np.ndarray, P_star: np.ndarray) -> np.ndarray:
         """The law at gain 1 on estimated corners P, P_star (B, N, 3) (as `Expert.twist`)."""
@@ -290,32 +359,90 @@ class FilteredPnPPBVS:
         if obs.n_points != len(corners):
             raise ValueError(f"observations hold {obs.n_points} corners, the board {len(corners)}")
         B = obs.batch_size
-        if self._twists is None or len(self._twists) != B:
-            self._twists = np.zeros((B, self.latency + 1, 6))
-        f = self.filter
-        f.ensure(B)
-        # the frame's time is `latency` steps back: the motion since the filter's last frame is
-        # the twist commanded latency + 1 steps ago
-        f.predict(np.where(f.started[:, None], self._twists[:, 0], 0.0), self.dt)
-        f.update(np.asarray(obs.current[:, -1], dtype=np.float64), np.asarray(obs.valid))
-        T_now = f.T
-        for j in range(1, self.latency + 1):
-            T_now = se3_inv(se3_exp(self._twists[:, j] * self.dt)) @ T_now
+        T_now = self.tracker.track(obs)
         self.estimate = T_now  # the board in the camera now, as the law reads it
         T_db, ok_star = self._goal_poses(obs.desired)
         P, P_star = camera_points(T_now, corners), camera_points(T_db, corners)
-        ready = f.started & ok_star
+        ready = self.tracker.started & ok_star
         twist = np.zeros((B, 6))
         if ready.any():
             unit = self.unit_twist(P[ready], P_star[ready])
             x = np.abs(P[ready] - P_star[ready]).max(axis=(1, 2))
             twist[ready] = self.gain(x)[:, None] * unit
-        self._twists = np.concatenate([self._twists[:, 1:], twist[:, None]], axis=1)
+        self.tracker.commanded(twist)
         return twist
+
+    def executed(self, twist: np.ndarray) -> None:
+        """The twists (B, 6) (m/s, rad/s) the robot ran this step, where they differ from
+        what act() returned: the filter predicts the next frame from them."""
+        self.tracker.commanded(twist)
 
     def __repr__(self) -> str:
         shown = ", ".join(f"{k}={v:g}" for k, v in self.params.items())
         return (
             f"FilteredPnPPBVS(tags={self._board.num_tags}, tag_size={self._board.tag_size}, "
             f"law={self.law!r}, latency={self.latency}, dt={self.dt}, {shown})"
+        )
+
+
+class CornerFilter:
+    """A policy's observation filtered over frames: obs -> obs whose current corners are the
+    board's corners projected at the `BoardTracker` estimate, for any policy that reads
+    corners (`ServoPolicy.corner_filter`, `OnnxPolicy`).
+
+    Why: a learned policy reads one frame, so a camera's per-frame jitter goes straight into its
+    twist; the filter gives it what the filtered anchor's law reads (the same estimate), so
+    a network trained on steady corners sees steady corners, and the comparison with the
+    anchor is over the same frames, filtered.
+
+    board: the TagBoard (or config or preset name) the corners come from; latency: the
+    camera's frames of latency (the estimate is moved on by the twists commanded since, and
+    the corners returned are those of the camera now); dt: the control period (s); params:
+    `KALMAN_PARAMS` (defaults: `FILTER_DEFAULTS`). Only the last frame's corners change,
+    and only where the corner is detected (`valid`) and the filter has an estimate; `desired`
+    and every other field pass through. Reads observations of one frame (`n_obs` 1).
+
+    Per step, `__call__(obs)` and then `commanded(twist)` with the twist executed (the policy
+    calls it with the twist it returns; a robot that changes the twist calls it again).
+    """
+
+    def __init__(self, board=None, *, latency: int = 0, dt: float = DT, **params) -> None:
+        from diffhead.sim.board import as_board
+
+        p = _filter_params(params, KALMAN_PARAMS)
+        _check_timing(latency, dt)
+        self._board = as_board(board)
+        self.params, self.latency, self.dt = p, int(latency), float(dt)
+        self.tracker = BoardTracker(self._board.corners, latency, dt, p)
+
+    def settings(self) -> dict:
+        """Its arguments as JSON (the board aside): `CornerFilter(board, **settings())`."""
+        return {"latency": self.latency, "dt": self.dt, **self.params}
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        self.tracker.reset(mask)
+
+    def commanded(self, twist: np.ndarray) -> None:
+        self.tracker.commanded(twist)
+
+    def __call__(self, obs: ServoObs) -> ServoObs:
+        corners = self._board.corners
+        if obs.n_points != len(corners):
+            raise ValueError(f"observations hold {obs.n_points} corners, the board {len(corners)}")
+        if obs.n_obs != 1:
+            raise ValueError(
+                f"the corner filter reads one frame per step, got observations of {obs.n_obs}"
+            )
+        T_now = self.tracker.track(obs)
+        P = camera_points(T_now, corners)
+        x = P[..., :2] / np.maximum(P[..., 2:], 1e-6)
+        use = np.asarray(obs.valid, dtype=bool) & self.tracker.started[:, None]
+        current = np.array(obs.current, copy=True)
+        current[:, -1] = np.where(use[..., None], x.astype(current.dtype), current[:, -1])
+        return replace(obs, current=current)
+
+    def __repr__(self) -> str:
+        shown = ", ".join(f"{k}={v:g}" for k, v in self.settings().items())
+        return (
+            f"CornerFilter(tags={self._board.num_tags}, tag_size={self._board.tag_size}, {shown})"
         )

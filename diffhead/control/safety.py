@@ -121,8 +121,18 @@ class VisibilityFilter:
 
     def act(self, obs: ServoObs) -> np.ndarray:
         """The policy's twists (B, 6), each moved to the nearest one that keeps its env's
-        corners `margin_px` inside the image and the camera `clearance` above the board."""
-        return self.filter(self.policy.act(obs), obs)
+        corners `margin_px` inside the image and the camera `clearance` above the board.
+        A policy that predicts from the twists it commands (`executed`: a corner filter, the
+        filtered anchor) is told the filtered twist."""
+        twist = self.filter(self.policy.act(obs), obs)
+        self.executed(twist)
+        return twist
+
+    def executed(self, twist: np.ndarray) -> None:
+        """Pass the twists (B, 6) the robot ran to the wrapped policy, if it uses them."""
+        executed = getattr(self.policy, "executed", None)
+        if executed is not None:
+            executed(twist)
 
     def filter(self, twist: np.ndarray, obs: ServoObs) -> np.ndarray:
         """`twist` (B, 6) (m/s, rad/s, camera frame) filtered for the current view of `obs`

@@ -126,22 +126,26 @@ class Collector:
         frames = []
         for _ in range(steps):
             label = self.env.expert_chunk(self.horizon)
-            stored = self._observed_labels(label)
             seen = self.obs if self.policy is None else self.policy.observe(self.obs)
+            stored = self._observed_labels(label, seen)
             frames.append(_frame(seen, stored))
             twist = label[:, 0].copy()
             if self.policy is not None and not self.by_expert.all():
                 student = self.policy.act(seen, observed=True)
                 twist[~self.by_expert] = student[~self.by_expert]
+            if self.policy is not None:
+                self.policy.executed(twist)  # a corner filter predicts from what ran
             self.obs, _, restart = self.rollout.step(twist)
             if self.policy is not None and restart.any():
                 self.policy.reset(mask=restart)
         return {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
 
-    def _observed_labels(self, label: np.ndarray) -> np.ndarray:
+    def _observed_labels(self, label: np.ndarray, seen: ServoObs) -> np.ndarray:
         """The labels to store for the expert's chunks `label` (B, H, 6), which it edits in
-        place: rows within `observed_teacher_radius` of their goal (true TE) whose views PnP
-        solves become the observed chunk, and a residual policy stores label minus it.
+        place, given the step's observation as the policy reads it (`seen`: its corner
+        filter's corners where it has one): rows within `observed_teacher_radius` of their
+        goal (true TE) whose views PnP solves become the observed chunk, and a residual
+        policy stores label minus it.
 
         One `observed_expert_chunk` per step serves both, on the rows that need it: every env
         for a residual policy (its law's, so the stored correction is exactly zero inside the
@@ -158,11 +162,9 @@ class Collector:
             return label
         if self._goal_poses is None:
             self._goal_poses = GoalPoses(corners)
-        T_db, ok_star = self._goal_poses(self.obs.desired)
+        T_db, ok_star = self._goal_poses(seen.desired)
         goal = T_db[rows], ok_star[rows]
-        chunk, solved = observed_expert_chunk(
-            self.obs, rows, law, corners, self.horizon, env.dt, goal
-        )
+        chunk, solved = observed_expert_chunk(seen, rows, law, corners, self.horizon, env.dt, goal)
         take = solved & near[rows]
         label[rows[take]] = chunk[take]
         return label if base is None else label - chunk  # unsolved rows: the law's twist is 0

@@ -55,6 +55,10 @@ class TrainConfig(RunConfig):
     `residual`: None, or an image-only controller ("pnp-hybrid", "pnp-pbvs") whose twist the
     policy adds to its network's (`ServoPolicy(residual=...)`); the network is then trained on
     the expert's chunk minus that law's. Online runs only.
+    `corner_filter`: None, or the settings of the policy's corner filter
+    (`ServoPolicy.corner_filter`, e.g. `{"latency": 1}` for a camera a frame late): the student
+    then collects, learns and validates on the corners filtered over frames, as it will act.
+    Online runs of one frame (`n_obs` 1) only.
     `workers`: collector workers, Ray actors each with its own `num_envs` envs and a policy
     copy, feeding the learner here (`diffhead.train.distributed`; the `distributed` extra);
     0 (default): the in-process loop, which needs no Ray. `address`: the Ray cluster to run
@@ -105,6 +109,7 @@ class TrainConfig(RunConfig):
     hard_turns: float = 0.0
     observed_teacher_radius: float = 0.0
     residual: str | None = None
+    corner_filter: dict | None = None
     workers: int = 0
     address: str | None = None
 
@@ -123,9 +128,10 @@ class TrainConfig(RunConfig):
         "steps",
         "init",
         "residual",
+        "corner_filter",
     )
-    """The fields that describe the network (`train(policy, config)` refuses them; horizon,
-    n_obs and n_act come from the policy)."""
+    """The fields that describe the policy: its network, residual law and corner filter
+    (`train(policy, config)` refuses them; horizon, n_obs and n_act come from the policy)."""
     POSITIVE_INTS = RunConfig.POSITIVE_INTS + (
         "n_obs",
         "horizon",
@@ -185,6 +191,20 @@ class TrainConfig(RunConfig):
                 )
             if self.static:
                 raise ValueError("residual applies to online runs only (the student adds the law)")
+        if self.corner_filter is not None:
+            if not isinstance(self.corner_filter, dict):
+                raise ValueError(
+                    f"corner_filter must be None or a dict of CornerFilter settings, got "
+                    f"{self.corner_filter!r}"
+                )
+            if self.static or self.n_obs != 1:
+                raise ValueError(
+                    "corner_filter applies to online runs of one frame (n_obs 1) only: the "
+                    "filter runs in the student's loop, one frame per step"
+                )
+            from diffhead.control.filtered import CornerFilter
+
+            CornerFilter(None, **self.corner_filter)  # a ValueError naming a bad setting
         for flag in ("estimate_pose", "with_pose_error"):
             if getattr(self, flag) and not self.with_pose:
                 raise ValueError(f"{flag} applies to with_pose runs only")

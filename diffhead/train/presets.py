@@ -248,7 +248,38 @@ for _base in ("diffusionvs-shortcut-pnp-angle", "regression-pnp-angle"):
 third of the learning rate, a residual on `pnp-hybrid`, zero within 3 cm of the goal). A
 comparison of the heads, not a shipping candidate."""
 
+PRESETS["diffusionvs-shortcut-pnp-residual-kf-abc"] = PRESETS[
+    "diffusionvs-shortcut-pnp-residual-abc"
+].replace(
+    init="diffusionvs-shortcut-pnp-residual-abc",
+    observation="detector:camera",
+    corner_filter={"latency": 1},
+)
+"""The default policy fine-tuned for 600k more frames on the camera (`detector:camera`, one
+frame of latency) behind its corner filter (`ServoPolicy.corner_filter`), so that it collects,
+learns and validates on the filtered corners it acts on there. It ships, with its filter, only
+if on validation seed 1 (100 episodes per set) its SR is at least the default's behind the same
+filter on both B and C under both `gaussian:1:0` and `detector:camera`, and above it in their
+sum. It did (`benchmarks/results/camera_validation.json`) and ships."""
+
+for _head in ("diffusionvs", "regression"):
+    PRESETS[f"{_head}-pnp-residual-kf-abc"] = PRESETS[f"{_head}-pnp-abc"].replace(
+        init=f"{_head}-pnp-abc",
+        frames=600_000,
+        lr=3e-4,
+        observed_teacher_radius=0.03,
+        residual="pnp-hybrid",
+        observation="detector:camera",
+        corner_filter={"latency": 1},
+    )
+"""Diffusion against regression behind the corner filter on the camera: the shipped equal-budget
+pair `diffusionvs-pnp-abc` / `regression-pnp-abc`, each fine-tuned for 600k frames at a third of
+its rate as a residual on `pnp-hybrid` (zero within 3 cm) under `detector:camera` behind the
+filter. A comparison of the heads, not a shipping candidate."""
+
 NOT_SHIPPED: dict[str, str] = {
+    "diffusionvs-pnp-residual-kf-abc": "the diffusion arm of the camera pair behind the filter",
+    "regression-pnp-residual-kf-abc": "the regression arm of the camera pair behind the filter",
     "diffusionvs-shortcut-pnp-angle-residual-abc": "the diffusion arm of the residual Table I pair",
     "regression-pnp-angle-residual-abc": "the regression arm of the residual Table I pair",
     "diffusionvs-shortcut-pnp-abc-observed-all-long": "missed its rule: below "

@@ -65,6 +65,7 @@ def build_policy(cfg: TrainConfig, n_points: int = 4) -> ServoPolicy:
         meta={"train": cfg.to_dict(), "observation": describe_observation(cfg.observation)},
         residual=cfg.residual,
     )
+    policy.corner_filter = cfg.corner_filter
     if cfg.init is not None:
         start = ServoPolicy.load(cfg.init)
         try:
@@ -361,7 +362,8 @@ def check_out(out: object) -> Path:
 
 def policy_config(policy: ServoPolicy, cfg: RunConfig) -> RunConfig:
     """`cfg` for training the given `policy`: its network fields checked, horizon, n_obs, n_act
-    and residual taken from the policy (TrainConfig), its observation recorded in the policy."""
+    residual and corner filter taken from the policy (TrainConfig), its observation recorded in
+    the policy."""
     if not isinstance(policy, ServoPolicy):
         raise TypeError(
             f"train() trains a ServoPolicy (ServoPolicy.from_net(net) makes one of a network), "
@@ -396,6 +398,7 @@ def policy_config(policy: ServoPolicy, cfg: RunConfig) -> RunConfig:
             n_obs=policy.n_obs,
             n_act=policy.n_act,
             residual=policy.residual,
+            corner_filter=policy.corner_filter,
         )
         policy.meta = {**policy.meta, "observation": describe_observation(cfg.observation)}
     return cfg
