@@ -290,8 +290,9 @@ class ServoPolicy(nn.Module):
             out["sampling"] = dict(self.decoder.sampling)
         if self.safety is not None:
             out["safety"] = self.safety
-        if self.corner_filter is not None:
-            out["corner_filter"] = self.corner_filter
+        corner_filter = self.corner_filter  # a dict made from the filter on each read
+        if corner_filter is not None:
+            out["corner_filter"] = corner_filter
         return out
 
     def apply_deploy_settings(self, settings: dict) -> None:

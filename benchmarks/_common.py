@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from diffhead.serialization import atomic_write_json
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -53,7 +55,7 @@ def write_result(
         whole = json.loads(path.read_text()) if path.is_file() else {}
         whole[key] = record
         record = whole
-    path.write_text(json.dumps(record, indent=2) + "\n")
+    atomic_write_json(path, record)  # a killed benchmark never leaves half a results file
     print(f"wrote {path}" + (f" (key {key})" if key is not None else ""))
     return path
 

@@ -39,6 +39,7 @@ from diffhead.adapters import ServoPolicy, shipped_checkpoints
 from diffhead.cards import DEFAULT_POLICY
 from diffhead.serialization import (
     WEIGHTS_SHA256,
+    atomic_write_json,
     checkpoint_paths,
     read_checkpoint,
     save_checkpoint,
@@ -288,7 +289,7 @@ def main() -> int:
         else:  # the JSON alone holds the config: rewrite it with the weights file's digest
             digest = hashlib.sha256(weights.read_bytes()).hexdigest()
             beside = {**new, WEIGHTS_SHA256: digest}
-            json_path.write_text(json.dumps(beside, indent=2, sort_keys=True) + "\n")
+            atomic_write_json(json_path, beside, sort_keys=True)
         policy = ServoPolicy.load(name)  # loads as its card says
         assert policy.card == new["card"] and policy.deploy_settings() == new.get("deploy", {})
         print(f"{name}: {new['card']['measured']}")

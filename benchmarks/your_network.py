@@ -39,6 +39,7 @@ from retrofit_corner_mlp import CornerMLP  # noqa: E402
 
 from diffhead.adapters import ServoPolicy, retrofit  # noqa: E402
 from diffhead.bench import evaluate  # noqa: E402
+from diffhead.serialization import atomic_write_json  # noqa: E402
 from diffhead.train import Learner, TrainConfig, train  # noqa: E402
 
 NETWORKS = {
@@ -116,7 +117,7 @@ def cmd_train(args: argparse.Namespace) -> None:
         "wall_clock_budget_s": args.seconds,
         "report": report.summary(),
     }
-    (out / "report.json").write_text(json.dumps(record, indent=2) + "\n")
+    atomic_write_json(out / "report.json", record)
 
 
 def arm_rate(name: str, arm: str) -> float:

@@ -242,6 +242,7 @@ class BoardTracker:
     """
 
     def __init__(self, corners: np.ndarray, latency: int, dt: float, params: dict) -> None:
+        _check_timing(latency, dt)
         self.filter = PoseKalman(corners, **{k: params[k] for k in KALMAN_PARAMS})
         self.latency, self.dt = int(latency), float(dt)
         self._twists: np.ndarray | None = None  # (B, latency + 1, 6), oldest first
@@ -260,6 +261,9 @@ class BoardTracker:
 
     def track(self, obs: ServoObs) -> np.ndarray:
         """T_cb (B, 4, 4): the board in each camera now (meaningful where `started`)."""
+        n = len(self.filter.corners)
+        if obs.n_points != n:
+            raise ValueError(f"observations hold {obs.n_points} corners, the board {n}")
         B = obs.batch_size
         if self._twists is None or len(self._twists) != B:
             self._twists = np.zeros((B, self.latency + 1, 6))
@@ -317,7 +321,6 @@ class FilteredPnPPBVS:
         if law not in LAWS:
             raise ValueError(f"unknown law {law!r}; choose one of {', '.join(LAWS)}")
         p = _filter_params(params, tuple(FILTER_DEFAULTS))
-        _check_timing(latency, dt)
         a = p["gain_zero"] - p["gain_inf"]
         if abs(a) > 1e-12 and not p["gain_slope"] / a > 0:
             raise ValueError(
@@ -327,11 +330,14 @@ class FilteredPnPPBVS:
             )
         self.params = p
         self._board = as_board(board)
-        self.law, self.latency, self.dt = law, int(latency), float(dt)
+        self.law = law
         self._goal_poses = GoalPoses(self._board.corners)
         self.tracker = BoardTracker(self._board.corners, latency, dt, p)
-        self.filter = self.tracker.filter
         self.estimate: np.ndarray | None = None
+
+    latency = property(lambda self: self.tracker.latency, doc="frames of camera latency")
+    dt = property(lambda self: self.tracker.dt, doc="the control period (s)")
+    filter = property(lambda self: self.tracker.filter, doc="its `PoseKalman`")
 
     @property
     def board(self) -> dict:
@@ -356,8 +362,6 @@ class FilteredPnPPBVS:
 
     def act(self, obs: ServoObs) -> np.ndarray:
         corners = self._board.corners
-        if obs.n_points != len(corners):
-            raise ValueError(f"observations hold {obs.n_points} corners, the board {len(corners)}")
         B = obs.batch_size
         T_now = self.tracker.track(obs)
         self.estimate = T_now  # the board in the camera now, as the law reads it
@@ -409,15 +413,13 @@ class CornerFilter:
     def __init__(self, board=None, *, latency: int = 0, dt: float = DT, **params) -> None:
         from diffhead.sim.board import as_board
 
-        p = _filter_params(params, KALMAN_PARAMS)
-        _check_timing(latency, dt)
+        self.params = _filter_params(params, KALMAN_PARAMS)
         self._board = as_board(board)
-        self.params, self.latency, self.dt = p, int(latency), float(dt)
-        self.tracker = BoardTracker(self._board.corners, latency, dt, p)
+        self.tracker = BoardTracker(self._board.corners, latency, dt, self.params)
 
     def settings(self) -> dict:
         """Its arguments as JSON (the board aside): `CornerFilter(board, **settings())`."""
-        return {"latency": self.latency, "dt": self.dt, **self.params}
+        return {"latency": self.tracker.latency, "dt": self.tracker.dt, **self.params}
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         self.tracker.reset(mask)
@@ -426,15 +428,12 @@ class CornerFilter:
         self.tracker.commanded(twist)
 
     def __call__(self, obs: ServoObs) -> ServoObs:
-        corners = self._board.corners
-        if obs.n_points != len(corners):
-            raise ValueError(f"observations hold {obs.n_points} corners, the board {len(corners)}")
         if obs.n_obs != 1:
             raise ValueError(
                 f"the corner filter reads one frame per step, got observations of {obs.n_obs}"
             )
         T_now = self.tracker.track(obs)
-        P = camera_points(T_now, corners)
+        P = camera_points(T_now, self._board.corners)
         x = P[..., :2] / np.maximum(P[..., 2:], 1e-6)
         use = np.asarray(obs.valid, dtype=bool) & self.tracker.started[:, None]
         current = np.array(obs.current, copy=True)
