@@ -185,9 +185,14 @@ def _cmd_train_sequence(args: argparse.Namespace) -> int:
         sampling=tuple(args.set) if args.set else None,
         teacher=args.teacher,
         width=width,
+        observation=getattr(args, "observation", None),  # the deprecated spelling refuses it
+        objective=getattr(args, "objective", None),
     )
     if args.init is not None and not args.init_weights:
-        raise ValueError("--init needs --init-weights (the CNS release weights to start from)")
+        raise ValueError(
+            "--init needs --init-weights (the CNS release weights, or with --init checkpoint "
+            "a diffhead checkpoint, to start from)"
+        )
     if args.init_weights:
         changes["init"] = args.init or "cns-encoder"
     cfg = sequence.SequenceConfig(backbone=args.backbone or "graphvs", **changes)
@@ -560,13 +565,29 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--backbone", choices=sequence, default="graphvs", help="default graphvs")
     q.add_argument(
         "--init-weights",
-        help="start the encoder + backbone from the CNS release weights at this path",
+        help="start the encoder + backbone from the CNS release weights at this path (or, "
+        "with --init checkpoint, the whole net from a diffhead checkpoint: a path or a "
+        "shipped name)",
     )
     q.add_argument(
         "--init",
         choices=weight_inits,
         help="with --init-weights: cns-encoder (default) gives both arms a random "
-        "decoder; cns also keeps CNS's GraphVS decoder",
+        "decoder; cns also keeps CNS's GraphVS decoder; checkpoint fine-tunes a trained "
+        "policy of the same backbone",
+    )
+    q.add_argument(
+        "--objective",
+        choices=DIFFUSION_OBJECTIVES,
+        help="graphdiffvs: the diffusion head's objective (default flow; mip: the two-step "
+        "iterative regression arm)",
+    )
+    q.add_argument(
+        "--observation",
+        type=_observation,
+        help="what the net sees while training and validating: exact (default), "
+        "gaussian:<px>[:<goal_px>], detector[:<path>], detector:camera, ... "
+        "(labels always come from the true pose)",
     )
     q.add_argument("--num-envs", type=int, help="parallel envs (split evenly over the sets)")
     q.add_argument(

@@ -74,6 +74,9 @@ SEQUENCE_FLAGS = [
     (["--backbone", "graphdiffvs", "--width", "128"], {"width": 128}),
     (["--init-weights", "w.pth"], {"init_weights": "w.pth", "init": "cns-encoder"}),
     (["--init-weights", "w.pth", "--init", "cns"], {"init": "cns"}),
+    (["--init-weights", "graphvs", "--init", "checkpoint"], {"init": "checkpoint"}),
+    (["--observation", "detector"], {"observation": "detector"}),
+    (["--backbone", "graphdiffvs", "--objective", "mip"], {"objective": "mip"}),
     (["--num-envs", "6"], {"num_envs": 6}),
     (["--teacher", "hybrid"], {"teacher": "hybrid"}),
     (["--set", "AB", "--num-envs", "4"], {"sampling": ("A", "B")}),
@@ -115,9 +118,7 @@ def test_train_sequence_refuses_a_head_width_for_graphvs(capsys, tmp_path, train
     assert "applies to graphdiffvs only" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(
-    "words", [["--with-pose"], ["--head", "regression"], ["--observation", "exact"]]
-)
+@pytest.mark.parametrize("words", [["--with-pose"], ["--head", "regression"], ["--n-obs", "2"]])
 def test_train_sequence_has_no_online_flags(capsys, tmp_path, trainers, words):
     with pytest.raises(SystemExit) as err:
         main(["train-sequence", *words, "--out", str(tmp_path)])

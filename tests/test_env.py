@@ -9,6 +9,7 @@ from diffhead.control import DT, MAX_LOST_FRAMES, Expert
 from diffhead.geometry import pose_errors, se3_exp, se3_inv
 from diffhead.sim import ServoEnv, TagBoard
 from diffhead.sim.env import HARD_TURN_DEG
+from diffhead.sim.observation import CNS_JITTER_PX, describe_observation
 from diffhead.sim.sampling import SAMPLING_SETS
 
 
@@ -144,6 +145,24 @@ def test_gaussian_observation_is_seeded_and_observe_draws_none():
         env.camera.normalize(env.camera.project(env.board.corners, env.T_wd)),
         atol=1e-12,
     )  # goal std 0: exact
+
+
+def test_cns_augmentation_jitters_and_swaps_a_share_of_the_current_corners():
+    env = ServoEnv(64, "A", board="grid2x2", observation="cns", seed=0)
+    obs = env.reset()
+    clean = env.camera.normalize(env.camera.project(env.board.corners, env.T_wc))
+    err_px = np.abs(obs.current[:, -1] - clean).max(axis=-1) * env.camera.fx
+    inside = obs.valid & (err_px <= CNS_JITTER_PX)
+    # one of 16 corners (int(0.1 x 16)) is an outlier per env; the rest jitter within 1.08 px
+    assert np.all(obs.valid.sum(1) - inside.sum(1) == 1)
+    assert err_px[obs.valid & ~inside].min() > CNS_JITTER_PX
+    exact = ServoEnv(64, "A", board="grid2x2", seed=0).reset()
+    np.testing.assert_array_equal(obs.valid, exact.valid)  # the in-view test is untouched
+    np.testing.assert_allclose(obs.desired, exact.desired, atol=1e-12)  # the goal exact
+    assert describe_observation("cns:0.5:0")["name"] == "cns:0.5:0"
+    for bad in ("cns:-1", "cns:1:2", "cns:a", "cns:1:0.1:3"):
+        with pytest.raises(ValueError, match="cns"):
+            ServoEnv(2, observation=bad)
 
 
 def test_gaussian_observation_perturbs_the_goal_by_default():

@@ -26,6 +26,7 @@ from diffhead.train.sequence import (
     SequenceRun,
     SetBlocks,
     build_graph_net,
+    build_graph_policy,
     teacher_twist,
 )
 
@@ -217,7 +218,7 @@ def test_sequence_config_names_the_valid_choices():
     for init in ("cns", "cns-encoder"):
         with pytest.raises(ValueError, match="init_weights"):
             SequenceConfig(init=init)
-    with pytest.raises(ValueError, match="scratch, cns-encoder, cns"):
+    with pytest.raises(ValueError, match="scratch, cns-encoder, cns, checkpoint"):
         SequenceConfig(init="pretrained")
     with pytest.raises(ValueError, match="split evenly"):
         SequenceConfig(num_envs=4, sampling=("A", "B", "C"))
@@ -231,9 +232,54 @@ def test_compare_prints_table3_beside_the_paper():
     ]
     assert result["rows"][0]["paper"] == TABLE_III["graphvs"]["A"]
     assert result["rows"][0]["smoothness"] >= 0
+    for row in result["rows"]:  # every miss has its cause
+        failures = row["failures"]
+        assert sum(failures["causes"].values()) == failures["failures"]
+        assert failures["failures"] == round(3 * (1 - row["sr"] / 100))
     result["rows"][1].update(sr=0.0, te_cm=None, re_deg=None)  # a method with no success
     text = format_table(result)
     lines = text.splitlines()
     assert "3 trials" in lines[0] and "SR %" in lines[1]
     assert lines[3].split()[:4] == ["A", "graphvs", f"{result['rows'][0]['sr']:.0f}", "98"]
     assert lines[4].split() == ["A", "graphdiffvs", "0", "100", "-", "0.19", "-", "0.14"]
+
+
+def test_checkpoint_init_fine_tunes_a_trained_policy_of_the_same_backbone(tmp_path):
+    trained = graphvs_policy(_tiny("graphvs"), board=BOARD, seed=5)
+    trained.save(tmp_path / "trained")
+    cfg = _cfg(backbone="graphvs", init="checkpoint", init_weights=str(tmp_path / "trained"))
+    start = build_graph_policy(cfg)
+    for k, v in trained.state_dict().items():
+        assert torch.equal(start.state_dict()[k], v), k
+    with pytest.raises(ValueError, match="does not match the architecture"):
+        build_graph_policy(cfg.replace(backbone="graphdiffvs"))
+    with pytest.raises(ValueError, match="checkpoint's path or shipped name"):
+        SequenceConfig(init="checkpoint")
+
+
+def test_a_run_trains_and_validates_on_its_observation(tmp_path):
+    with pytest.raises(ValueError, match="observation"):
+        _cfg(observation="blurry")
+    logs = {}
+    for name in ("exact", "gaussian:5"):
+        policy = SequenceRun(_cfg(observation=name), tmp_path / name, progress=False).train()
+        assert policy.meta["observation"]["name"] == name
+        logs[name] = json.loads((tmp_path / name / "log.json").read_text())
+    assert logs["gaussian:5"]["config"]["observation"] == "gaussian:5"
+    # same seeds, same episodes: only what the net saw differs, so its losses do
+    losses = {n: [r["loss"] for r in log["rows"]] for n, log in logs.items()}
+    assert losses["exact"] != losses["gaussian:5"]
+
+
+def test_a_mip_graphdiffvs_trains_saves_and_acts(tmp_path, servo_obs):
+    with pytest.raises(ValueError, match="applies to graphdiffvs only"):
+        SequenceConfig(backbone="graphvs", objective="mip")
+    with pytest.raises(ValueError, match="valid: flow, ddpm, shortcut, mip"):
+        SequenceConfig(backbone="graphdiffvs", objective="euler")
+    policy = SequenceRun(_cfg(objective="mip"), tmp_path, progress=False).train()
+    assert policy.decoder.head.config.objective == "mip"
+    loaded = ServoPolicy.load(tmp_path / "policy")
+    assert loaded.decoder.head.config.objective == "mip"
+    obs = servo_obs(2, n_points=16, seed=3)
+    policy.eval().reset(), loaded.eval().reset()
+    np.testing.assert_allclose(loaded.act(obs), policy.act(obs), atol=1e-6)

@@ -10,7 +10,10 @@ the successful episodes (None when there is none).
 from __future__ import annotations
 
 from diffhead.bench.evaluate import Policy, evaluate
+from diffhead.bench.failures import failure_table
 from diffhead.bench.paper import TABLE_III
+from diffhead.sim.board import as_board
+from diffhead.sim.episodes import episodes
 
 __all__ = [
     "compare",
@@ -27,11 +30,13 @@ def compare(
 ) -> dict:
     """{"trials", "seed", "rows": [{"method", "set", "sr" (%), "te_cm", "re_deg",
     "sr_paper_criterion" (%), "feature_losses", "smoothness" (mean |a_t - a_t-1| over the last
-    20 steps, `Report.smoothness_mean`), "paper": {...} or None}]}."""
+    20 steps, `Report.smoothness_mean`), "failures" (the cause of every miss,
+    `bench.failures.failure_table`), "paper": {...} or None}]}."""
     rows = []
     for s in sets:
         for name, policy in policies.items():
-            r = evaluate(policy, s, trials=trials, seed=seed, progress=progress)
+            r = evaluate(policy, s, trials=trials, seed=seed, traces=trials, progress=progress)
+            eps = episodes(s, trials, seed, board=as_board(r.config["board"]))
             none = not r.success().any()
             rows.append(
                 {
@@ -43,6 +48,7 @@ def compare(
                     "sr_paper_criterion": 100 * r.sr_paper,
                     "feature_losses": r.feature_losses,
                     "smoothness": r.smoothness_mean,
+                    "failures": failure_table(r, eps),
                     "paper": TABLE_III.get(name, {}).get(s),
                 }
             )

@@ -19,6 +19,9 @@ A model is chosen by name wherever a `ServoEnv` is made (`ServoEnv(observation=.
 * `detector:camera[:file=<path>][:<key>=<value>...]`: a fast model of `rendered:camera`'s
   corners, per-frame jitter and blur included (`diffhead.sim.camera_detector`), calibrated by
   `diffhead calibrate-detector --camera` and shipped as `diffhead/assets/detector_camera.json`.
+* `cns[:<jitter_px>[:<mismatch>]]`: CNS's training augmentation on the current corners
+  (uniform jitter, a share of the corners replaced by random image points each frame; the
+  goal exact), for training the graph pair the way CNS does (`CNSAugmentation`).
 
 The goal corners go through the same model as the current ones: the goal image is observed
 (rendered and detected, or perturbed) once per episode. A model observes a subset of the envs
@@ -42,6 +45,9 @@ from diffhead.sim.detect import DEFAULT_REFINE, REFINE_METHODS
 from diffhead.sim.visibility import MIN_DEPTH, facing, in_view
 
 __all__ = [
+    "CNSAugmentation",
+    "CNS_JITTER_PX",
+    "CNS_MISMATCH",
     "DETECTOR_MODEL_FILE",
     "DetectorObservation",
     "DetectorParams",
@@ -158,6 +164,62 @@ class GaussianObservation(ObservationModel):
         f = np.array([self.camera.fx, self.camera.fy])
         std = self.goal_std_px if goal else self.std_px
         x = x + rng.normal(0.0, std, size=x.shape) / f
+        return np.where(ok[..., None], x, 0.0), ok
+
+
+CNS_JITTER_PX = 0.002 * 540.0
+"""Half-width (px) of the `cns` model's uniform jitter: CNS's short-sequence training adds
+U(-1, 1) x 0.002 in normalized coordinates at its focal length of 540 px (about 1.08 px; std
+0.62 px)."""
+
+CNS_MISMATCH = 0.1
+"""Share of the corners the `cns` model replaces by a random image position each frame."""
+
+
+class CNSAugmentation(ObservationModel):
+    """CNS's training augmentation (hhcaz/CNS, `cns/sim/dataset.py`, short-sequence stage) on
+    the current corners: uniform jitter U(-jitter_px, jitter_px) per corner and axis, and
+    `int(mismatch x N)` of the corners in view replaced each frame by points drawn uniformly
+    over the image (outliers, reported detected). The goal frame is exact, as in CNS. CNS's third
+    augmentation, dropping regions of points, needs 64 points or more and is off on a board's
+    4-16 corners, as it is in CNS for so few points."""
+
+    def __init__(
+        self,
+        board: TagBoard,
+        camera: Camera,
+        num_envs: int,
+        jitter_px: float = CNS_JITTER_PX,
+        mismatch: float = CNS_MISMATCH,
+    ) -> None:
+        super().__init__(board, camera, num_envs)
+        if not (np.isfinite(jitter_px) and 0 <= jitter_px <= 100):
+            raise ValueError(f"cns jitter must be pixels in [0, 100], got {jitter_px}")
+        if not (np.isfinite(mismatch) and 0 <= mismatch <= 1):
+            raise ValueError(f"cns mismatch must be a share in [0, 1], got {mismatch}")
+        self.jitter_px, self.mismatch = float(jitter_px), float(mismatch)
+
+    @property
+    def spec(self) -> str:
+        return f"cns:{self.jitter_px:g}:{self.mismatch:g}"
+
+    def to_dict(self) -> dict:
+        return {"name": self.spec, "jitter_px": self.jitter_px, "mismatch": self.mismatch}
+
+    def observe(self, idx, T_wc, P, rng, goal):
+        x, ok = super().observe(idx, T_wc, P, rng, goal)
+        if goal:
+            return x, ok
+        cam = self.camera
+        f = np.array([cam.fx, cam.fy])
+        x = x + rng.uniform(-self.jitter_px, self.jitter_px, size=x.shape) / f
+        k, n = ok.shape
+        swapped = int(self.mismatch * n)
+        if swapped:  # among the corners in view: `ok` stays the in-view test the world reads
+            rows = np.repeat(np.arange(k), swapped)
+            cols = np.argsort(np.where(ok, rng.random((k, n)), 2.0), axis=1)[:, :swapped].ravel()
+            uv = rng.uniform((0.0, 0.0), (cam.width - 1.0, cam.height - 1.0), size=(len(rows), 2))
+            x[rows, cols] = (uv - (cam.cx, cam.cy)) / f
         return np.where(ok[..., None], x, 0.0), ok
 
 
@@ -432,6 +494,16 @@ def _gaussian(board, camera, num_envs, arg):
     return GaussianObservation(board, camera, num_envs, *values)
 
 
+def _cns(board, camera, num_envs, arg):
+    try:
+        values = [float(v) for v in arg.split(":")] if arg else []
+        if len(values) > 2:
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"cns takes '[<jitter_px>[:<mismatch>]]', got {arg!r}") from None
+    return CNSAugmentation(board, camera, num_envs, *values)
+
+
 def _rendered_args(arg: str | None) -> tuple[str, int]:
     """(refine, supersample) of 'rendered[:<refine>[:<supersample>]]', validated."""
     refine, _, supersample = (arg or DEFAULT_REFINE).partition(":")
@@ -492,6 +564,7 @@ OBSERVATION_MODELS: dict[str, Callable[..., ObservationModel]] = {
     "gaussian": _gaussian,
     "rendered": _rendered,
     "detector": _detector,
+    "cns": _cns,
 }
 """Model name -> factory(board, camera, num_envs, parameter string or None)."""
 
@@ -517,7 +590,8 @@ def make_observation(
             f"unknown observation model {spec!r}; valid: exact, "
             "gaussian:<px>[:<goal_px>], "
             "rendered[:<refine>[:<supersample>]], detector[:<path>], "
-            "rendered:camera[:<key>=<value>...], detector:camera[:<key>=<value>...]"
+            "rendered:camera[:<key>=<value>...], detector:camera[:<key>=<value>...], "
+            "cns[:<jitter_px>[:<mismatch>]]"
         )
     return OBSERVATION_MODELS[name](board, camera, num_envs, arg if sep else None)
 

@@ -33,9 +33,26 @@ from .runlog import RunFolder, next_boundary
 __all__ = [
     "RunBase",
     "RunConfig",
+    "start_from",
 ]
 
 logger = logging.getLogger(__name__)
+
+
+def start_from(policy, checkpoint: str):
+    """Load the weights of `checkpoint` (a path or a shipped name) into `policy`, the policy a
+    config describes, to fine-tune it; ValueError when the checkpoint is another network."""
+    from diffhead.adapters import ServoPolicy  # the adapters import the trainers' configs
+
+    start = ServoPolicy.load(checkpoint)
+    try:
+        policy.load_state_dict(start.state_dict())
+    except RuntimeError as err:
+        raise ValueError(
+            f"init checkpoint {checkpoint!r} does not match the architecture this config "
+            f"describes: {err}"
+        ) from None
+    return policy
 
 
 class RunConfig(DictConfig):

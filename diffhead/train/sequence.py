@@ -22,13 +22,19 @@ folder and config continues). Every `checkpoint_every` frames the run commits an
 envs, the episode draws, the GRU memory and the sampling generators restart from a seed of the
 frame count, as a resumed run does, so resuming reproduces the uninterrupted run bit for bit.
 
-Initialization (`init`): "scratch", "cns-encoder" or "cns". "cns-encoder" starts both arms
-from the official CNS encoder + backbone with a freshly initialized decoder (GraphVS's two
-MLPs, GraphDiffVS's diffusion head): the shipped Table III pair uses it, so the arms differ
+Initialization (`init`): "scratch", "cns-encoder", "cns" or "checkpoint". "cns-encoder" starts
+both arms from the official CNS encoder + backbone with a freshly initialized decoder (GraphVS's
+two MLPs, GraphDiffVS's diffusion head): the shipped Table III pair uses it, so the arms differ
 only in the decoder and its loss. "cns" also keeps CNS's trained GraphVS decoder while
 GraphDiffVS's head starts from random: a head start for one arm, kept for using the CNS net as
 it was released. "scratch" is fair too, but at the budgets this machine allows random init
-leaves both arms far from servoing (a probe's figures are in docs/results.md).
+leaves both arms far from servoing (a probe's figures are in docs/results.md). "checkpoint"
+fine-tunes a trained diffhead policy of the same backbone (`init_weights` is its path or shipped
+name, e.g. "graphvs"): the noise-aware graph pair starts from the shipped one.
+
+`observation` is what the net sees while training and validating (an observation model of
+`diffhead.sim.observation`, e.g. "detector"); the teacher's label always comes from the true
+pose, as in the online trainer.
 """
 
 from __future__ import annotations
@@ -46,10 +52,12 @@ import torch
 from diffhead.adapters import ENCODERS, ServoPolicy, graphdiffvs, graphvs_policy, obs_to_tensors
 from diffhead.backbones.graphvs import GraphVS
 from diffhead.control import BOARD_CLEARANCE, HYBRID_IMAGE_WEIGHT, hybrid_points, pbvs_pose
+from diffhead.heads import DIFFUSION_OBJECTIVES
 from diffhead.obs import ServoObs
 from diffhead.sim import BOARD_PRESETS, Rollout, ServoEnv, get_sampling_set
+from diffhead.sim.observation import check_observation, describe_observation
 
-from .base import RunBase, RunConfig
+from .base import RunBase, RunConfig, start_from
 from .learn import Learner
 
 __all__ = [
@@ -66,7 +74,7 @@ __all__ = [
 ]
 
 TEACHERS = ("pbvs", "hybrid")
-INITS = ("scratch", "cns-encoder", "cns")
+INITS = ("scratch", "cns-encoder", "cns", "checkpoint")
 TEACHER_GAIN = 1.0
 """1/s. CNS's teacher is v = -R^T t, w = -theta u (gain 1), linear part / d; the CNS weights
 output that magnitude. At our dt = 0.05 s it shrinks the error 5% per step: a Set-C start
@@ -83,7 +91,10 @@ class SequenceConfig(RunConfig):
     straight-line PBVS, `pbvs_pose`) or "hybrid" (the visibility-keeping DiffusionVS expert,
     `hybrid_points`), both at `gain`, linear part / d (`teacher_twist`). Validation evaluates the
     EMA policy on `eval_trials` episodes of every training set with `eval_seed` (never the
-    tables' seed 0). Env seeds derive from `seed` and are offset from 0.
+    tables' seed 0), the net seeing `observation` in training and validation. `init` and
+    `init_weights`: the module docstring. `objective`: GraphDiffVS's diffusion objective (None:
+    `graphdiffvs`'s default, flow; "mip" is the two-step iterative regression arm). Env seeds
+    derive from `seed` and are offset from 0.
     """
 
     backbone: str = "graphvs"
@@ -112,6 +123,8 @@ class SequenceConfig(RunConfig):
     log_every: int = 10_000
     checkpoint_every: int = 20_000
     seed: int = 1
+    observation: str = "exact"
+    objective: str | None = None
 
     NETWORK_FIELDS: ClassVar[tuple[str, ...]] = (
         "backbone",
@@ -121,6 +134,7 @@ class SequenceConfig(RunConfig):
         "width",
         "depth",
         "steps",
+        "objective",
     )
     """The fields that describe the network (`train(policy, config)` refuses them)."""
     POSITIVE_INTS = RunConfig.POSITIVE_INTS + ("tbptt", "hidden")
@@ -141,9 +155,22 @@ class SequenceConfig(RunConfig):
         if self.init not in INITS:
             raise ValueError(f"unknown init {self.init!r}; valid: {', '.join(INITS)}")
         if self.init != "scratch" and not self.init_weights:
-            raise ValueError(
-                f"init={self.init!r} needs init_weights, the path of cns_state_dict.pth"
+            what = (
+                "a checkpoint's path or shipped name"
+                if self.init == "checkpoint"
+                else ("the path of cns_state_dict.pth")
             )
+            raise ValueError(f"init={self.init!r} needs init_weights, {what}")
+        check_observation(self.observation)
+        if self.objective is not None:
+            if self.backbone != "graphdiffvs":
+                raise ValueError(
+                    f"objective is the diffusion head's: it applies to graphdiffvs only, not "
+                    f"{self.backbone}"
+                )
+            if self.objective not in DIFFUSION_OBJECTIVES:
+                valid = ", ".join(DIFFUSION_OBJECTIVES)
+                raise ValueError(f"unknown objective {self.objective!r}; valid: {valid}")
         if not self.sampling or not set(self.sampling) <= {"A", "B", "C"}:
             raise ValueError(f"sampling must name sets among A, B, C, got {self.sampling}")
         if self.num_envs % len(self.sampling):
@@ -190,9 +217,11 @@ def build_graph_net(cfg: SequenceConfig) -> GraphVS:
     # shipped runs' initial weights were made (a GraphDiffVS head is drawn after them).
     fresh = GraphVS(cfg.hidden)
     if cfg.backbone == "graphdiffvs":
-        steps = {} if cfg.steps is None else {"steps": cfg.steps}
-        fresh = graphdiffvs(cfg.hidden, width=cfg.width, depth=cfg.depth, **steps)
-    if cfg.init == "scratch":
+        head = {} if cfg.steps is None else {"steps": cfg.steps}
+        if cfg.objective is not None:
+            head["objective"] = cfg.objective
+        fresh = graphdiffvs(cfg.hidden, width=cfg.width, depth=cfg.depth, **head)
+    if cfg.init in ("scratch", "checkpoint"):  # a checkpoint's weights: build_graph_policy
         return fresh
     if cfg.hidden != 128:
         raise ValueError(f"the CNS weights have hidden 128, the config asks {cfg.hidden}")
@@ -204,13 +233,15 @@ def build_graph_net(cfg: SequenceConfig) -> GraphVS:
 
 
 def build_graph_policy(cfg: SequenceConfig) -> ServoPolicy:
-    """The untrained ServoPolicy of a config (board = the config's board preset)."""
-    return graphvs_policy(
+    """The ServoPolicy a config starts from (board = the config's board preset): untrained, or
+    with the weights of the checkpoint `cfg.init_weights` when `cfg.init == "checkpoint"`."""
+    policy = graphvs_policy(
         build_graph_net(cfg),
         board=BOARD_PRESETS[cfg.board].to_dict(),
         seed=cfg.seed,
-        meta={"train": cfg.to_dict()},
+        meta={"train": cfg.to_dict(), "observation": describe_observation(cfg.observation)},
     )
+    return start_from(policy, cfg.init_weights) if cfg.init == "checkpoint" else policy
 
 
 class SetBlocks:
@@ -268,7 +299,9 @@ class SequenceRun(RunBase):
         cfg = self.cfg
         enc, dec = self.policy.encoder, self.policy.decoder
         seed = 1000 * cfg.seed + self.frames + 1
-        env = ServoEnv(cfg.num_envs, cfg.sampling, board=cfg.board, seed=seed)
+        env = ServoEnv(
+            cfg.num_envs, cfg.sampling, board=cfg.board, seed=seed, observation=cfg.observation
+        )
         draw = SetBlocks(cfg.sampling, env, seed)
         episodes = Rollout(env, cfg.expert_fraction, np.random.default_rng(seed), draw=draw)
         gen = torch.Generator().manual_seed(seed)
@@ -308,9 +341,10 @@ class SequenceRun(RunBase):
         return done
 
     def validate(self) -> dict:
-        """SR (TE < 1 cm, RE < 1 deg) of the EMA policy per training set, on `eval_seed`."""
+        """SR (TE < 1 cm, RE < 1 deg) of the EMA policy per training set, on `eval_seed`, seeing
+        the run's observation."""
         out = {}
-        for s, report in self._evaluate_sets().items():
+        for s, report in self._evaluate_sets(self.cfg.observation).items():
             out[f"val_sr_{s}"] = report.sr
             out[f"val_te_mean_all_{s}"] = report.te_mean_all
         return out

@@ -35,7 +35,7 @@ from diffhead.adapters import DECODERS, ENCODERS, ServoPolicy
 from diffhead.sim import ServoEnv
 from diffhead.sim.observation import describe_observation
 
-from .base import RunBase, RunConfig
+from .base import RunBase, RunConfig, start_from
 from .buffer import ReplayBuffer
 from .collect import Collector, transition_specs
 from .config import TrainConfig
@@ -66,16 +66,7 @@ def build_policy(cfg: TrainConfig, n_points: int = 4) -> ServoPolicy:
         residual=cfg.residual,
     )
     policy.corner_filter = cfg.corner_filter
-    if cfg.init is not None:
-        start = ServoPolicy.load(cfg.init)
-        try:
-            policy.load_state_dict(start.state_dict())
-        except RuntimeError as err:
-            raise ValueError(
-                f"init checkpoint {cfg.init!r} does not match the architecture "
-                f"this config describes: {err}"
-            ) from None
-    return policy
+    return policy if cfg.init is None else start_from(policy, cfg.init)
 
 
 class Run(RunBase):
@@ -400,5 +391,5 @@ def policy_config(policy: ServoPolicy, cfg: RunConfig) -> RunConfig:
             residual=policy.residual,
             corner_filter=policy.corner_filter,
         )
-        policy.meta = {**policy.meta, "observation": describe_observation(cfg.observation)}
+    policy.meta = {**policy.meta, "observation": describe_observation(cfg.observation)}
     return cfg
