@@ -34,6 +34,8 @@ from diffhead.bench import episodes, evaluate
 from diffhead.bench.failures import failure_table
 from diffhead.control import FILTERED, make_controller
 from diffhead.control.filtered import FilteredPnPPBVS
+from diffhead.sim import BOARD_PRESETS
+from diffhead.sim.board import as_board
 from diffhead.sim.observation import describe_observation
 
 CLASSICAL = ("pnp-pbvs", "pnp-hybrid", "pnp-pbvs-kf", "pnp-hybrid-kf", "ibvs-mean")
@@ -46,7 +48,7 @@ def camera_latency(observation: str) -> int:
     return int(describe_observation(observation).get("camera", {}).get("latency", 0))
 
 
-def make_row(name: str, observation: str):
+def make_row(name: str, observation: str, board: str | None = None):
     """A controller (a filtered one set to the observation's latency), or a checkpoint (a
     shipped name or a path) as it was saved, then any of these options, each after an `@`:
     `samples=<k>` (draws averaged per plan), `visibility` (its safety filter), `kf` (behind
@@ -54,9 +56,9 @@ def make_row(name: str, observation: str):
     user configures it), e.g. `runs/x/policy@samples=8@visibility@kf`."""
     if name in FILTERED:
         law = "hybrid" if name == "pnp-hybrid-kf" else "paper"
-        return FilteredPnPPBVS(law=law, latency=camera_latency(observation))
+        return FilteredPnPPBVS(board, law=law, latency=camera_latency(observation))
     if name in CLASSICAL:
-        return make_controller(name)
+        return make_controller(name, board)
     base, *options = name.split("@")
     policy = ServoPolicy.load(base)
     for option in options:
@@ -74,14 +76,27 @@ def make_row(name: str, observation: str):
     return policy
 
 
+def split_board(name: str) -> tuple[str, str | None]:
+    """A row's name without its `@board=<preset>` option, and that board (None: the row's own
+    board, a checkpoint's or one 0.2 m tag), e.g. `pnp-hybrid-kf@board=grid2x2` runs the
+    classical anchor on the graph pair's board, over the same episodes as the graph pair."""
+    parts = name.split("@")
+    boards = [p.removeprefix("board=") for p in parts if p.startswith("board=")]
+    if len(boards) > 1 or (boards and boards[0] not in BOARD_PRESETS):
+        raise ValueError(f"{name!r}: one @board=<preset> at most, from {sorted(BOARD_PRESETS)}")
+    return "@".join(p for p in parts if not p.startswith("board=")), (boards or [None])[0]
+
+
 def cell(name: str, set_name: str, observation: str, trials: int, seed: int) -> dict:
     t0 = time.perf_counter()
+    row, board = split_board(name)
     report = evaluate(
-        make_row(name, observation),
+        make_row(row, observation, board),
         set_name,
         trials=trials,
         seed=seed,
         observation=observation,
+        board=board,
         traces=trials,
         progress=False,
     )
@@ -97,7 +112,9 @@ def cell(name: str, set_name: str, observation: str, trials: int, seed: int) -> 
             "max": float(te.max()) if len(te) else None,
         },
         "feature_losses": report.feature_losses,
-        "failures": failure_table(report, episodes(set_name, trials, seed)),
+        "failures": failure_table(
+            report, episodes(set_name, trials, seed, board=as_board(report.config["board"]))
+        ),
         "policy": report.config["policy"],
         "observation": report.config["observation"],
         "wall_s": time.perf_counter() - t0,

@@ -91,6 +91,10 @@ COMMANDS = {
     "table3": "diffhead --threads 2 compare --sets A B C --trials 100 "
     "--out benchmarks/results/table3.json",
     "ddpm_diagnosis": "python benchmarks/ddpm_diagnosis.py",
+    "graph_noise": "python benchmarks/camera.py --rows pnp-hybrid@board=grid2x2 "
+    "pnp-hybrid-kf@board=grid2x2 graphvs graphdiffvs "
+    "runs/graph_noise/{graphvs,graphdiffvs}-s{1,2,3}/policy --observations detector "
+    "gaussian:0.5:0 --name graph_noise (the runs: python benchmarks/graph_noise.py train)",
 }
 """results file stem -> the command that wrote it (as benchmarks/README.md lists them)."""
 
@@ -185,7 +189,25 @@ SPECS: dict[str, Spec] = {
     "graphdiffvs": Spec(
         GRAPH, "Table III's GraphDiffVS: GraphVS with a diffusion head on its feature", "table3"
     ),
+    "graphvs-detector": Spec(
+        GRAPH,
+        "graphvs fine-tuned on detector corners (384k frames): a graph policy for detected "
+        "corners; pnp-hybrid on the same corners is far ahead on B / C",
+        "graph_noise",
+        row="runs/graph_noise/graphvs-s3/policy",
+    ),
+    "graphdiffvs-detector": Spec(
+        GRAPH,
+        "graphdiffvs fine-tuned on detector corners, graphvs-detector's equal-budget diffusion arm",
+        "graph_noise",
+        row="runs/graph_noise/graphdiffvs-s1/policy",
+    ),
 }
+ANALYTIC_COLUMNS = {
+    "camera": ("gaussian:0.5:0", "gaussian:1:0", "detector:camera"),
+    "graph_noise": ("detector", "gaussian:0.5:0"),
+}
+"""The columns a card quotes from a results file that benchmarks/camera.py wrote."""
 
 
 def _percent(values: list[float]) -> str:
@@ -207,12 +229,12 @@ def measured(name: str, spec: Spec) -> str:
             f"{' / '.join(sets)} under the detector model ({cfg['criterion']}; "
             f"{cfg['trials']} episodes per set, seed {cfg['seed']}{setting}), {where}"
         )
-    if spec.source == "camera":
+    if spec.source in ANALYTIC_COLUMNS:
         cells = data["results"][row]
         cfg = data["config"]
         parts = [
             f"{_percent([cells[f'{s}/{obs}']['sr'] for s in 'ABC'])} under {obs}"
-            for obs in ("gaussian:0.5:0", "gaussian:1:0", "detector:camera")
+            for obs in ANALYTIC_COLUMNS[spec.source]
         ]
         return (
             f"SR {'; '.join(parts)} on Set A / B / C ({cfg['criterion']}; "

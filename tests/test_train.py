@@ -395,7 +395,8 @@ def test_train_config_round_trips_and_presets_cover_the_shipped_names():
         TrainConfig.from_dict({**cfg.to_dict(), "epochz": 3})
     assert cfg.total_updates == (1000 - 10) // cfg.frames_per_update
     assert TrainConfig(static=True, frames=512, epochs=3, batch_size=64).total_updates == 24
-    shipped = {p.stem for p in CHECKPOINTS.glob("*.json")} - {"graphvs", "graphdiffvs"}
+    # the graph checkpoints come from the sequence trainer (benchmarks/, not TrainConfig presets)
+    shipped = {p.stem for p in CHECKPOINTS.glob("*.json") if not p.stem.startswith("graph")}
     assert set(PRESETS) - set(NOT_SHIPPED) == shipped  # each made a shipped checkpoint, and back
     assert set(NOT_SHIPPED) <= set(PRESETS)
     assert preset("diffusionvs-ddpm").objective == "ddpm"
