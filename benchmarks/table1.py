@@ -1,7 +1,14 @@
 """Table I: diffusion vs regression, wo/ and w/ pose, equal training budget (shipped
-checkpoints, 100 frozen Set-A episodes, seed 0), plus the smoothness figure near the goal.
+checkpoints, 100 frozen Set-A episodes, seed 0), plus the smoothness figure near the goal and
+the cause of every miss (`diffhead.bench.failures`).
 
     python benchmarks/table1.py            # -> benchmarks/results/table1.json
+    python benchmarks/table1.py --mip      # with the MIP arm (presets mip, mip-pose) beside
+
+The MIP arm (the Minimal Iterative Policy, `objective="mip"`) is not shipped: `--mip` reads its
+run folders, `runs/table1/mip[-pose][-exact]` (trained by `diffhead train --preset
+mip-exact --out runs/table1/mip-exact`, then `--preset mip --out runs/table1/mip`, and the same
+with `-pose`), at the budget and recipe of the diffusionvs / regression rows.
 """
 
 from __future__ import annotations
@@ -9,10 +16,11 @@ from __future__ import annotations
 import argparse
 
 import torch
-from _common import markdown_table, write_result
+from _common import ROOT, markdown_table, write_result
 
 from diffhead.adapters import ServoPolicy
-from diffhead.bench import evaluate
+from diffhead.bench import episodes, evaluate
+from diffhead.bench.failures import failure_table
 from diffhead.bench.paper import TABLE_I
 
 NAMES = (
@@ -26,18 +34,28 @@ NAMES = (
     "regression-pose-exact",
     "diffusionvs-ddpm",
 )
+MIP_RUNS = {
+    name: f"runs/table1/{name}/policy"
+    for name in ("mip-exact", "mip-pose-exact", "mip", "mip-pose")
+}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--names", nargs="+", default=list(NAMES))
+    ap.add_argument("--mip", action="store_true", help="add the MIP arm's rows (MIP_RUNS)")
     args = ap.parse_args()
+    sources = {name: name for name in args.names}
+    if args.mip:
+        sources.update({name: str(ROOT / path) for name, path in MIP_RUNS.items()})
     torch.set_num_threads(1)
     results, rows = {}, []
-    for name in args.names:
-        report = evaluate(ServoPolicy.load(name), "A", trials=args.trials, seed=0)
+    for name, source in sources.items():
+        policy = ServoPolicy.load(source)
+        report = evaluate(policy, "A", trials=args.trials, seed=0, traces=args.trials)
         s = results[name] = report.summary()
+        s["failures"] = failure_table(report, episodes("A", args.trials, 0, board=policy.board))
         p = TABLE_I.get(name.replace("-ddpm", ""), {})  # the paper's diffusion head is a DDPM
         rows.append(
             [

@@ -277,7 +277,28 @@ pair `diffusionvs-pnp-abc` / `regression-pnp-abc`, each fine-tuned for 600k fram
 its rate as a residual on `pnp-hybrid` (zero within 3 cm) under `detector:camera` behind the
 filter. A comparison of the heads, not a shipping candidate."""
 
+PRESETS.update(
+    {
+        "mip-exact": _BASE.replace(objective="mip"),
+        "mip-pose-exact": _BASE.replace(objective="mip", with_pose=True),
+        "mip": NOISE_AWARE.replace(objective="mip", init="runs/table1/mip-exact/policy"),
+        "mip-pose": NOISE_AWARE.replace(
+            objective="mip", with_pose=True, init="runs/table1/mip-pose-exact/policy"
+        ),
+    }
+)
+"""Table I's MIP arm (the Minimal Iterative Policy of "Much Ado About Noising": two steps of
+iterative regression with injected noise, `objective="mip"`): the diffusionvs / regression
+recipe and budget exactly (stage 1 on exact corners, stage 2 fine-tuned on `detector`), so the
+three heads differ only in the decoder's objective. Comparison arms, not shipping candidates,
+so stage 2 starts from stage 1's run folder: `diffhead train --preset mip-exact --out
+runs/table1/mip-exact`, then `--preset mip --out runs/table1/mip` (from the repository root)."""
+
 NOT_SHIPPED: dict[str, str] = {
+    "mip-exact": "stage 1 of Table I's MIP arm",
+    "mip-pose-exact": "stage 1 of Table I's MIP arm with the pose",
+    "mip": "Table I's MIP arm (a comparison of the heads)",
+    "mip-pose": "Table I's MIP arm with the pose (a comparison of the heads)",
     "diffusionvs-pnp-residual-kf-abc": "the diffusion arm of the camera pair behind the filter",
     "regression-pnp-residual-kf-abc": "the regression arm of the camera pair behind the filter",
     "diffusionvs-shortcut-pnp-angle-residual-abc": "the diffusion arm of the residual Table I pair",
