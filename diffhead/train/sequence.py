@@ -155,11 +155,9 @@ class SequenceConfig(RunConfig):
         if self.init not in INITS:
             raise ValueError(f"unknown init {self.init!r}; valid: {', '.join(INITS)}")
         if self.init != "scratch" and not self.init_weights:
-            what = (
-                "a checkpoint's path or shipped name"
-                if self.init == "checkpoint"
-                else ("the path of cns_state_dict.pth")
-            )
+            what = "the path of cns_state_dict.pth"
+            if self.init == "checkpoint":
+                what = "a checkpoint's path or shipped name"
             raise ValueError(f"init={self.init!r} needs init_weights, {what}")
         check_observation(self.observation)
         if self.objective is not None:
