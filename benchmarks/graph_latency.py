@@ -7,7 +7,10 @@ with the GRU memory carried as in a servo loop (the graph is built once per targ
   head      GraphVS's decoder (two MLPs) or GraphDiffVS's DiffusionDecoder.sample (flow,
             its default 2 Euler steps from z = 0, `GRAPHDIFFVS_SAMPLING`), both to a (1, 6) twist
 Median over `--reps` calls after warm-up, eager PyTorch, untrained weights (latency does not
-depend on them).
+depend on them). `act_ms`: the whole control step a user calls, `ServoPolicy.act` of the
+shipped checkpoints at batch 1 (observation to twist, memory carried), eager and compiled
+(`policy.compile()`: the recurrent encoder eager, the decoder a traced plan), the two policies
+timed in interleaved rounds.
 
     .venv/bin/python benchmarks/graph_latency.py   # -> benchmarks/results/graph_latency.json
 """
@@ -15,12 +18,13 @@ depend on them).
 from __future__ import annotations
 
 import argparse
+import statistics
 from pathlib import Path
 
 import torch
 from _common import median_ms, write_result
 
-from diffhead.adapters import graphdiffvs, obs_to_tensors
+from diffhead.adapters import ServoPolicy, graphdiffvs, obs_to_tensors
 from diffhead.backbones.graphvs import GraphVS
 from diffhead.bench.paper import TABLE_IV_MS
 from diffhead.sim import ServoEnv
@@ -60,6 +64,32 @@ def measure(reps: int, seed: int) -> dict:
     return out
 
 
+ROUNDS = 5
+"""Interleaved rounds of the act() timing (each policy and path once per round; the median of
+each's round medians), so a slow spell of the machine hits every path alike."""
+
+
+def measure_act(reps: int, seed: int) -> dict:
+    """Median ms of one ServoPolicy.act at batch 1 per shipped graph policy, eager and
+    compiled, and GraphDiffVS's over GraphVS's per path."""
+    obs = ServoEnv(1, "A", board="grid2x2", seed=seed).reset()
+    policies = {}
+    for name in ("graphvs", "graphdiffvs"):
+        for path in ("eager", "compiled"):
+            policy = ServoPolicy.load(name).eval()
+            if path == "compiled":
+                policy.compile(batch_size=1)
+            policy.reset()
+            policies[name, path] = policy
+    rounds: dict = {key: [] for key in policies}
+    for _ in range(ROUNDS):
+        for key, policy in policies.items():
+            rounds[key].append(median_ms(lambda p=policy: p.act(obs), reps // ROUNDS, WARMUP))
+    ms = {f"{n}/{p}": statistics.median(v) for (n, p), v in rounds.items()}
+    ratio = {p: ms[f"graphdiffvs/{p}"] / ms[f"graphvs/{p}"] for p in ("eager", "compiled")}
+    return {"ms": ms, "graphdiffvs_over_graphvs": ratio, "target_ratio": 1.15}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--reps", type=int, default=500)
@@ -76,11 +106,18 @@ def main() -> None:
         "paper_table4_ms": TABLE_IV_MS,
         "target_total_ms_graphdiffvs": 3.0,
         **measure(args.reps, args.seed),
+        "act_ms": measure_act(args.reps, args.seed),
     }
     result["graphdiffvs_within_target"] = result["graphdiffvs"]["ms"]["total"] <= 3.0
     for name in ("graphvs", "graphdiffvs"):
         ms = result[name]["ms"]
         print(f"{name:12s} " + "  ".join(f"{k} {v:.3f} ms" for k, v in ms.items()))
+    act = result["act_ms"]
+    print("act() " + "  ".join(f"{k} {v:.3f} ms" for k, v in act["ms"].items()))
+    print(
+        "graphdiffvs / graphvs "
+        + "  ".join(f"{k} {v:.2f}x" for k, v in act["graphdiffvs_over_graphvs"].items())
+    )
     write_result("graph_latency", result, out=args.out)
 
 
