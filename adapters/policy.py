@@ -216,8 +216,7 @@ class ServoPolicy(nn.Module):
             twist = twist + self.residual_base.act(obs)
         if self._safety is not None:
             twist = self._safety.filter(twist, obs)
-        if self._corner_filter is not None:
-            self._corner_filter.commanded(twist)
+        self.executed(twist)  # what act() returns is what runs unless the caller says otherwise
         return twist
 
     def executed(self, twist: np.ndarray) -> None:

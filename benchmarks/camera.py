@@ -30,12 +30,11 @@ import numpy as np
 from _common import RESULTS, markdown_table, write_result
 
 from diffhead.adapters import ServoPolicy, shipped_checkpoints
-from diffhead.bench import episodes, evaluate
+from diffhead.bench import evaluate
 from diffhead.bench.failures import failure_table
 from diffhead.control import FILTERED, make_controller
 from diffhead.control.filtered import FilteredPnPPBVS
 from diffhead.sim import BOARD_PRESETS
-from diffhead.sim.board import as_board
 from diffhead.sim.observation import describe_observation
 
 CLASSICAL = ("pnp-pbvs", "pnp-hybrid", "pnp-pbvs-kf", "pnp-hybrid-kf", "ibvs-mean")
@@ -112,9 +111,7 @@ def cell(name: str, set_name: str, observation: str, trials: int, seed: int) -> 
             "max": float(te.max()) if len(te) else None,
         },
         "feature_losses": report.feature_losses,
-        "failures": failure_table(
-            report, episodes(set_name, trials, seed, board=as_board(report.config["board"]))
-        ),
+        "failures": failure_table(report),
         "policy": report.config["policy"],
         "observation": report.config["observation"],
         "wall_s": time.perf_counter() - t0,

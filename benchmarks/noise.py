@@ -25,7 +25,7 @@ import numpy as np
 from _common import markdown_table, write_result
 
 from diffhead.adapters import ServoPolicy
-from diffhead.bench import Report, episodes, evaluate
+from diffhead.bench import Report, evaluate
 from diffhead.bench.failures import failure_table
 from diffhead.control import CONTROLLERS, VisibilityFilter, make_controller
 
@@ -111,7 +111,7 @@ def cell(name: str, set_name: str, observation: str, trials: int, seed: int) -> 
         "re_mean_deg": report.re_mean,
         "feature_losses": report.feature_losses,
         "smoothness": float(np.mean(report.smoothness)),
-        "failures": failure_table(report, episodes(set_name, trials, seed)),
+        "failures": failure_table(report),
         "observation": report.config["observation"],
     }
 

@@ -19,7 +19,7 @@ import torch
 from _common import ROOT, markdown_table, write_result
 
 from diffhead.adapters import ServoPolicy
-from diffhead.bench import episodes, evaluate
+from diffhead.bench import evaluate
 from diffhead.bench.failures import failure_table
 from diffhead.bench.paper import TABLE_I
 
@@ -52,10 +52,11 @@ def main() -> None:
     torch.set_num_threads(1)
     results, rows = {}, []
     for name, source in sources.items():
-        policy = ServoPolicy.load(source)
-        report = evaluate(policy, "A", trials=args.trials, seed=0, traces=args.trials)
+        report = evaluate(
+            ServoPolicy.load(source), "A", trials=args.trials, seed=0, traces=args.trials
+        )
         s = results[name] = report.summary()
-        s["failures"] = failure_table(report, episodes("A", args.trials, 0, board=policy.board))
+        s["failures"] = failure_table(report)
         p = TABLE_I.get(name.replace("-ddpm", ""), {})  # the paper's diffusion head is a DDPM
         rows.append(
             [

@@ -357,8 +357,7 @@ class OnnxPolicy:
             twist = twist + self.residual_base.act(obs)
         if self.safety is not None:
             twist = self.safety.filter(twist, obs)
-        if self.corner_filter is not None:
-            self.corner_filter.commanded(twist)
+        self.executed(twist)  # what act() returns is what runs unless the caller says otherwise
         return twist
 
     def executed(self, twist: np.ndarray) -> None:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from diffhead.bench import Report, episodes, evaluate
-from diffhead.bench.failures import classify, failure_table, relative_yaw_deg
+from diffhead.bench.failures import classify, failure_table, relative_yaw_deg, report_episodes
 from diffhead.control import Expert
 
 
@@ -56,3 +56,9 @@ def test_classify_needs_every_episode_traced_and_counts_large_yaw():
     yaw = relative_yaw_deg(eps)
     assert yaw.shape == (8,) and np.all((yaw >= 0) & (yaw <= 180))
     assert table["large_yaw_episodes"] == int((yaw > 150).sum())
+    assert failure_table(r) == table  # without episodes: the report's own, drawn again
+    grid = evaluate(Expert(), "B", trials=4, seed=3, board="grid2x2", traces=4, progress=False)
+    again = report_episodes(grid)
+    want = episodes("B", 4, 3, board="grid2x2")
+    np.testing.assert_array_equal(again.start, want.start)
+    np.testing.assert_array_equal(again.goal, want.goal)

@@ -12,8 +12,6 @@ from __future__ import annotations
 from diffhead.bench.evaluate import Policy, evaluate
 from diffhead.bench.failures import failure_table
 from diffhead.bench.paper import TABLE_III
-from diffhead.sim.board import as_board
-from diffhead.sim.episodes import episodes
 
 __all__ = [
     "compare",
@@ -36,7 +34,6 @@ def compare(
     for s in sets:
         for name, policy in policies.items():
             r = evaluate(policy, s, trials=trials, seed=seed, traces=trials, progress=progress)
-            eps = episodes(s, trials, seed, board=as_board(r.config["board"]))
             none = not r.success().any()
             rows.append(
                 {
@@ -48,7 +45,7 @@ def compare(
                     "sr_paper_criterion": 100 * r.sr_paper,
                     "feature_losses": r.feature_losses,
                     "smoothness": r.smoothness_mean,
-                    "failures": failure_table(r, eps),
+                    "failures": failure_table(r),
                     "paper": TABLE_III.get(name, {}).get(s),
                 }
             )

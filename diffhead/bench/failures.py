@@ -22,7 +22,9 @@ import numpy as np
 
 from diffhead.bench.report import Report
 from diffhead.geometry import se3_inv
+from diffhead.sim.camera import Camera
 from diffhead.sim.episodes import Episodes
+from diffhead.sim.episodes import episodes as draw_episodes
 
 __all__ = [
     "CAUSES",
@@ -32,6 +34,7 @@ __all__ = [
     "classify",
     "failure_table",
     "relative_yaw_deg",
+    "report_episodes",
 ]
 
 NEAR = (0.05, 5.0)
@@ -84,9 +87,25 @@ def classify(report: Report) -> list[str | None]:
     return causes
 
 
-def failure_table(report: Report, episodes: Episodes) -> dict:
-    """Counts per cause, and how many failures (and episodes) had a large relative yaw."""
+def report_episodes(report: Report) -> Episodes:
+    """The frozen episodes a report of `evaluate` ran, drawn again from its config."""
+    cfg = report.config
+    return draw_episodes(
+        cfg["sampling"],
+        cfg["trials"],
+        cfg["seed"],
+        board=cfg["board"],
+        camera=Camera.from_dict(cfg["camera"]),
+    )
+
+
+def failure_table(report: Report, episodes: Episodes | None = None) -> dict:
+    """Counts per cause, and how many failures (and episodes) had a large relative yaw.
+    `episodes`: the report's (None: drawn again from its config, the set, trials, seed, board
+    and camera `evaluate` recorded)."""
     causes = classify(report)
+    if episodes is None:
+        episodes = report_episodes(report)
     large = relative_yaw_deg(episodes) > LARGE_YAW_DEG
     failed = np.array([c is not None for c in causes])
     counts = Counter(c for c in causes if c is not None)
